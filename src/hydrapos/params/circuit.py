@@ -1,0 +1,202 @@
+"""Parameters of one valve-controlled cylinder circuit (the paper's Figs. 1–3).
+
+All values are SI. The bounds are physical (a length cannot be negative, a rod must
+be thinner than its bore). Where each preset value comes from (paper table or a named
+assumption with its reason) is recorded in the preset file's ``[provenance]`` table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydrapos.errors import ParameterError
+from hydrapos.params.base import BoundError, Params, quantity
+from hydrapos.physics.orifice import k_from_geometry, k_from_rated
+from hydrapos.units import to_si
+
+
+@dataclass(frozen=True)
+class Fluid(Params):
+    """The working fluid, a 5 % oil-in-water emulsion on a longwall face."""
+
+    density: float = quantity("kg_m3", "emulsion density ρ", gt=0)
+    bulk_modulus: float = quantity("mpa", "effective bulk modulus E above ~10 MPa", gt=0)
+    kinematic_viscosity: float = quantity("mm2_s", "kinematic viscosity ν", gt=0)
+
+
+@dataclass(frozen=True)
+class Cylinder(Params):
+    """A double-acting cylinder: A2 is the rod-less (piston) area, A1 the annulus."""
+
+    bore: float = quantity("mm", "piston diameter D", gt=0)
+    rod: float = quantity("mm", "rod diameter d", gt=0)
+    stroke: float = quantity("mm", "stroke L", gt=0)
+    dead_volume_rodless: float = quantity("l", "rod-less chamber volume at x = 0, with its port", ge=0)
+    dead_volume_rod: float = quantity("l", "rod chamber volume at x = stroke, with its port", ge=0)
+    port_diameter: float = quantity("mm", "inlet/outlet port diameter d_r = d_c", gt=0)
+    port_cd: float = quantity("1", "discharge coefficient of a port", gt=0, le=1)
+
+    def _check(self) -> None:
+        if self.rod >= self.bore:
+            raise BoundError("rod", f"rod diameter {self.rod * 1e3:g} mm must be < bore {self.bore * 1e3:g} mm")
+
+    @property
+    def area_rodless(self) -> float:
+        """A2 = π/4·D² [m²]."""
+        return math.pi / 4.0 * self.bore**2
+
+    @property
+    def area_rod(self) -> float:
+        """A1 = π/4·(D² − d²) [m²], the annulus."""
+        return math.pi / 4.0 * (self.bore**2 - self.rod**2)
+
+
+@dataclass(frozen=True)
+class Restriction(Params):
+    """A fixed restriction, Q = k·√(Δp − p_crack) (Eq. 3), with an optional cracking pressure.
+
+    In a file, ``k`` may be written three ways (exactly one of them):
+    ``k_lpm_sqrtmpa``; a rated point ``rated_flow_lpm`` at ``rated_dp_mpa`` (a
+    catalogue's "250 L/min at 5 MPa"); or a geometry ``diameter_mm`` with ``cd``.
+    """
+
+    k: float = quantity("lpm_sqrtmpa", "flow coefficient k = Q/√Δp", gt=0)
+    cracking_pressure: float = quantity("mpa", "pressure before it passes flow", ge=0, default=0.0)
+
+    _FORMS = {"k": ("k_lpm_sqrtmpa",), "rated": ("rated_flow_lpm", "rated_dp_mpa"), "geometry": ("diameter_mm", "cd")}
+
+    @classmethod
+    def _normalise(cls, table: dict[str, Any], context: dict[str, Any]) -> dict[str, Any]:
+        where = context["where"]
+        given = [name for name, keys in cls._FORMS.items() if any(k in table for k in keys)]
+        if len(given) != 1:
+            forms = " | ".join(" + ".join(keys) for keys in cls._FORMS.values())
+            what = "none" if not given else " and ".join(given)
+            raise ParameterError(f"{where}: give the flow coefficient exactly one way ({forms}); got {what}")
+        keys = cls._FORMS[given[0]]
+        for key in keys:
+            if key not in table:
+                raise ParameterError(f"{where}: missing field {key!r} (needed with {' + '.join(keys)})")
+            v = table[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ParameterError(f"{where}.{key}: must be a number > 0, got {v!r}")
+        if given[0] == "rated":
+            k = k_from_rated(to_si(table.pop("rated_flow_lpm"), "lpm"), to_si(table.pop("rated_dp_mpa"), "mpa"))
+            table["k_lpm_sqrtmpa"] = k / to_si(1.0, "lpm_sqrtmpa")
+        elif given[0] == "geometry":
+            d = to_si(table.pop("diameter_mm"), "mm")
+            cd = table.pop("cd")
+            k = k_from_geometry(cd, math.pi / 4.0 * d**2, context["density"])
+            table["k_lpm_sqrtmpa"] = k / to_si(1.0, "lpm_sqrtmpa")
+        return table
+
+
+@dataclass(frozen=True)
+class CheckValve(Restriction):
+    """Pilot-operated check valve (FDYA400/31.5): free flow to the rod-less chamber,
+    reverse flow only while the C1 pilot holds it open. Diameters as Table 1 names them."""
+
+    spool_diameter: float = quantity("mm", "valve spool diameter d_f (Table 1)", gt=0, default=0.033)
+    control_piston_diameter: float = quantity("mm", "control piston diameter d_spool (Table 1)", gt=0, default=0.013)
+    ejector_rod_diameter: float = quantity("mm", "ejector rod diameter d_gan (Table 1)", gt=0, default=0.007)
+
+
+@dataclass(frozen=True)
+class Pipe(Params):
+    """A hose or pipe with joints: friction loss Eq. (19)–(20) plus local losses Eq. (21)."""
+
+    diameter: float = quantity("mm", "inner diameter d_f", gt=0)
+    length: float = quantity("m", "length l", ge=0)
+    roughness: float = quantity("mm", "absolute roughness Δ", ge=0)
+    joints: float = quantity("1", "number of joints", ge=0, integer=True)
+    joint_diameter: float = quantity("mm", "inner diameter of a joint d_ξ", gt=0)
+    joint_xi: float = quantity("1", "local loss coefficient ξ of one joint", ge=0)
+
+
+@dataclass(frozen=True)
+class Pump(Params):
+    """Emulsion pump station with its relief (safety) valve."""
+
+    nominal_flow: float = quantity("lpm", "nominal flow Q", gt=0)
+    relief_pressure: float = quantity("mpa", "relief valve setting p_set", gt=0)
+
+
+@dataclass(frozen=True)
+class Load(Params):
+    """What the piston moves: mass, friction, and an external force.
+
+    ``external_force`` is positive when it pushes the rod in (opposes extension).
+    """
+
+    mass: float = quantity("kg", "moving mass m", ge=0)
+    static_friction: float = quantity("kn", "static (break-away) friction F2", ge=0)
+    coulomb_friction: float = quantity("kn", "Coulomb (sliding) friction F1", ge=0)
+    external_force: float = quantity("kn", "external force on the rod, + pushes it in", default=0.0)
+
+    def _check(self) -> None:
+        if self.coulomb_friction > self.static_friction:
+            raise BoundError(
+                "coulomb_friction",
+                f"{self.coulomb_friction / 1e3:g} kN must be <= static friction {self.static_friction / 1e3:g} kN",
+            )
+
+
+@dataclass(frozen=True)
+class Circuit(Params):
+    """One cylinder unit: fluid, cylinder, the restrictions of Fig. 1, pipes, pump, load.
+
+    Components (the paper's coefficients in brackets):
+    ``filter`` (k2''), ``valve`` — each 3/2 section of the directional valve, P→C and
+    C→T alike — (k2' for the C2 section, k1 for the C1 section), ``check_valve`` (k2),
+    ``return_breaker`` (k1'), ``pipe_c2`` (valve C2 → check valve → rod-less chamber),
+    ``pipe_c1`` (valve C1 → rod chamber).
+    """
+
+    fluid: Fluid
+    cylinder: Cylinder
+    filter: Restriction
+    valve: Restriction
+    check_valve: CheckValve
+    return_breaker: Restriction
+    pipe_c2: Pipe
+    pipe_c1: Pipe
+    pump: Pump
+    load: Load
+    name: str = ""
+    description: str = ""
+    provenance: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def _extra_keys(cls) -> tuple[str, ...]:
+        return ("name", "description", "provenance")
+
+    @classmethod
+    def _extra_values(cls, extra: dict[str, Any], where: str) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key in ("name", "description"):
+            if key in extra:
+                if not isinstance(extra[key], str):
+                    raise ParameterError(f"{where}.{key}: expected text, got {extra[key]!r}")
+                out[key] = extra[key]
+        prov = extra.get("provenance", {})
+        if not isinstance(prov, dict) or not all(isinstance(v, str) for v in prov.values()):
+            raise ParameterError(f"{where}.provenance: expected a table of text entries")
+        out["provenance"] = dict(prov)
+        return out
+
+    @classmethod
+    def from_table(cls, table, where, context=None):
+        # a restriction given by its geometry needs the density: read the fluid first
+        context = dict(context or {})
+        if isinstance(table, dict) and "fluid" in table:
+            context["density"] = Fluid.from_table(table["fluid"], f"{where}.fluid").density
+        return super().from_table(table, where, context)
+
+    def to_table(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": self.name, "description": self.description}
+        out.update(super().to_table())
+        if self.provenance:
+            out["provenance"] = dict(self.provenance)
+        return out

@@ -13,7 +13,7 @@ import dataclasses
 import math
 import typing
 from dataclasses import MISSING, field
-from typing import Any, ClassVar
+from typing import Any
 
 from hydrapos.errors import ParameterError
 from hydrapos.units import UNITS, from_si, to_si
@@ -87,9 +87,6 @@ def _bound_message(f: dataclasses.Field, value_si: float) -> str | None:
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Base of parameter groups: checks every field's bounds, then :meth:`_check`."""
-
-    #: one line on what the group is; shown by ``hydrapos params show``
-    __doc_title__: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

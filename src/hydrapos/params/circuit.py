@@ -84,12 +84,12 @@ class Restriction(Params):
                 raise ParameterError(f"{where}.{key}: must be a number > 0, got {v!r}")
         if given[0] == "rated":
             k = k_from_rated(to_si(table.pop("rated_flow_lpm"), "lpm"), to_si(table.pop("rated_dp_mpa"), "mpa"))
-            table["k_lpm_sqrtmpa"] = k / to_si(1.0, "lpm_sqrtmpa")
+            table["k_lpm_sqrtmpa"] = float(k) / to_si(1.0, "lpm_sqrtmpa")
         elif given[0] == "geometry":
             d = to_si(table.pop("diameter_mm"), "mm")
             cd = table.pop("cd")
             k = k_from_geometry(cd, math.pi / 4.0 * d**2, context["density"])
-            table["k_lpm_sqrtmpa"] = k / to_si(1.0, "lpm_sqrtmpa")
+            table["k_lpm_sqrtmpa"] = float(k) / to_si(1.0, "lpm_sqrtmpa")
         return table
 
 

@@ -1,0 +1,5 @@
+import sys
+
+from hydrapos.cli import main
+
+sys.exit(main())

@@ -1,0 +1,182 @@
+"""The hydrapos command line: a thin layer over the package.
+
+Every error the user can cause prints one line, ``hydrapos: error: ...``, and exits
+non-zero without a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from hydrapos.errors import HydraposError, OperatingPointError, ParameterError
+from hydrapos.params import Circuit, load_circuit, load_preset, preset_names, preset_path
+from hydrapos.physics.operating_point import DIRECTIONS, minimum_inlet_pressure, solve
+from hydrapos.report.steady import format_point, format_sweep, point_records
+from hydrapos.units import from_si, to_si
+
+DEFAULT_PRESET = "paper-dn20"
+
+
+def circuit_options(f):
+    """``--preset NAME`` or ``--params FILE.toml``, wherever a circuit is needed."""
+    f = click.option(
+        "--params",
+        "params_file",
+        type=click.Path(dir_okay=False, path_type=Path),
+        help="Circuit parameter file (TOML), instead of a preset.",
+    )(f)
+    return click.option("--preset", help=f"Built-in parameter set (default {DEFAULT_PRESET}; see `hydrapos presets`).")(f)
+
+
+def pick_circuit(preset: str | None, params_file: Path | None) -> Circuit:
+    if preset and params_file:
+        raise click.UsageError("give --preset or --params, not both")
+    if params_file:
+        return load_circuit(params_file)
+    return load_preset(preset or DEFAULT_PRESET)
+
+
+def parse_sweep(text: str) -> np.ndarray:
+    """``START:STOP:COUNT`` in MPa -> COUNT evenly spaced pressures [Pa]."""
+    parts = text.split(":")
+    try:
+        start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise click.BadParameter(f"{text!r} is not START:STOP:COUNT (e.g. 5:31.5:6)", param_hint="--sweep") from None
+    if count < 1 or not 0 < start <= stop:
+        raise click.BadParameter(f"{text!r} needs 0 < START <= STOP and COUNT >= 1", param_hint="--sweep")
+    return to_si(np.linspace(start, stop, count), "mpa")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="hydrapos")
+def cli():
+    """Estimate and control the stroke of valve-controlled hydraulic cylinders from
+    inlet and return pressure. Units at this interface: MPa, L/min, mm, kN, s."""
+
+
+@cli.command()
+def presets():
+    """List the built-in parameter sets."""
+    for name in preset_names():
+        c = load_preset(name)
+        click.echo(f"{name:12s} {c.description}")
+
+
+@cli.group()
+def params():
+    """Show or check circuit parameter files."""
+
+
+@params.command("show")
+@click.argument("preset")
+def params_show(preset):
+    """Print the TOML of a built-in PRESET, with the source of every value."""
+    click.echo(preset_path(preset).read_text(encoding="utf-8"), nl=False)
+
+
+@params.command("check")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+def params_check(file):
+    """Validate a parameter FILE; print its areas and flow coefficients."""
+    c = load_circuit(file)
+    cyl = c.cylinder
+    click.echo(f"{file}: valid ({c.name or 'unnamed'})")
+    click.echo(f"  A2 (rod-less) {cyl.area_rodless * 1e4:.2f} cm2, A1 (annulus) {cyl.area_rod * 1e4:.2f} cm2")
+    for name in ("filter", "valve", "check_valve", "return_breaker"):
+        k = getattr(c, name).k
+        click.echo(f"  k {name:15s} {from_si(k, 'lpm_sqrtmpa'):8.2f} (L/min)/sqrt(MPa)")
+
+
+@cli.command()
+@circuit_options
+@click.option("--direction", type=click.Choice(sorted(DIRECTIONS)), help="Direction of motion (default: extend; both for --sweep).")
+@click.option("--p-in", "p_in", type=float, help="Main inlet pressure [MPa].")
+@click.option("--p-out", "p_out", type=float, default=0.0, show_default=True, help="Main return pressure [MPa].")
+@click.option("--load-kn", type=float, default=None, help="External force on the rod [kN], + pushes it in (default: the circuit's).")
+@click.option("--sweep", help="Inlet pressures START:STOP:COUNT [MPa] instead of --p-in.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def steady(preset, params_file, direction, p_in, p_out, load_kn, sweep, as_json):
+    """Steady flow, piston speed, full-stroke time and each component's pressure drop
+    at given inlet and return pressures (the paper's Eqs. 5-30)."""
+    circuit = pick_circuit(preset, params_file)
+    if (p_in is None) == (sweep is None):
+        raise click.UsageError("give --p-in or --sweep (one of them)")
+    f_ext = circuit.load.external_force if load_kn is None else to_si(load_kn, "kn")
+    if sweep is None:
+        records = steady_point(circuit, direction or "extend", to_si(p_in, "mpa"), to_si(p_out, "mpa"), f_ext)
+        rec = records[0]
+        click.echo(json.dumps(rec, indent=2) if as_json else format_point(rec))
+        return
+    pressures = parse_sweep(sweep)
+    records = []
+    for how in [direction] if direction else sorted(DIRECTIONS):
+        op = solve(circuit, how, pressures, to_si(p_out, "mpa"), f_ext)
+        records += point_records(circuit, op)
+    if as_json:
+        click.echo(json.dumps(records, indent=2))
+    else:
+        click.echo(f"{circuit.name}: steady operating points, p_out {p_out:g} MPa, load {from_si(f_ext, 'kn'):g} kN")
+        click.echo(format_sweep(records))
+
+
+def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: float) -> list[dict]:
+    """One operating point, or a clear error when it cannot exist."""
+    if not p_in > p_out:
+        raise OperatingPointError(
+            f"--p-in {from_si(p_in, 'mpa'):g} MPa must be above --p-out {from_si(p_out, 'mpa'):g} MPa"
+        )
+    op = solve(circuit, how, p_in, p_out, f_ext)
+    if not op.moving.all():
+        p_min = float(minimum_inlet_pressure(circuit, how, p_out, f_ext))
+        raise OperatingPointError(
+            f"p_in {from_si(p_in, 'mpa'):g} MPa cannot move the piston ({how}, p_out "
+            f"{from_si(p_out, 'mpa'):g} MPa, load {from_si(f_ext, 'kn'):g} kN): it needs p_in above "
+            f"{from_si(p_min, 'mpa'):.3f} MPa"
+        )
+    return point_records(circuit, op)
+
+
+@cli.command()
+@circuit_options
+def demo(preset, params_file):
+    """The main job on a built-in preset. For now: the steady table of the paper's
+    test method (section 3.3), both directions, 5 to 31.5 MPa."""
+    circuit = pick_circuit(preset, params_file)
+    pressures = to_si(np.array([5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 31.5]), "mpa")
+    p_out = to_si(1.0, "mpa")
+    records = []
+    for how in sorted(DIRECTIONS):
+        records += point_records(circuit, solve(circuit, how, pressures, p_out))
+    click.echo(f"hydrapos demo: {circuit.name} - {circuit.description}")
+    click.echo("steady operating points at p_out 1 MPa, no external load (`hydrapos steady --help` for more)\n")
+    click.echo(format_sweep(records))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the CLI, turning every user error into one line and an exit code."""
+    try:
+        cli.main(args=argv, prog_name="hydrapos", standalone_mode=False)
+    except click.exceptions.Exit as e:
+        return e.exit_code
+    except click.ClickException as e:
+        click.echo(f"hydrapos: error: {e.format_message()}", err=True)
+        return e.exit_code
+    except click.exceptions.Abort:
+        click.echo("hydrapos: aborted", err=True)
+        return 130
+    except HydraposError as e:
+        click.echo(f"hydrapos: error: {e}", err=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -166,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         cli.main(args=argv, prog_name="hydrapos", standalone_mode=False)
     except click.exceptions.Exit as e:
         return e.exit_code
+    except click.exceptions.NoArgsIsHelpError as e:
+        click.echo(e.format_message())
+        return 0
     except click.ClickException as e:
         click.echo(f"hydrapos: error: {e.format_message()}", err=True)
         return e.exit_code

@@ -8,15 +8,13 @@ converts a value in that unit to SI: ``si = value * FACTORS[suffix]``.
 
 from __future__ import annotations
 
-import numpy as np
-
 MPA = 1.0e6  # Pa per MPa
 KN = 1.0e3  # N per kN
 MM = 1.0e-3  # m per mm
 LITRE = 1.0e-3  # m³ per L
 LPM = LITRE / 60.0  # m³/s per L/min
 #: (L/min)/sqrt(MPa) in (m³/s)/sqrt(Pa): the engineer's unit for a flow coefficient.
-LPM_PER_SQRT_MPA = LPM / np.sqrt(MPA)
+LPM_PER_SQRT_MPA = LPM / MPA**0.5
 
 #: suffix -> (factor to SI, SI unit, display text)
 UNITS: dict[str, tuple[float, str, str]] = {

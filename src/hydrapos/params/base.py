@@ -175,10 +175,12 @@ class Params:
                 out[f.name] = value.to_table()
             elif "unit" in f.metadata:
                 v = from_si(value, f.metadata["unit"])
-                out[toml_key(f)] = int(round(v)) if f.metadata["integer"] else _tidy(v)
+                out[toml_key(f)] = int(round(v)) if f.metadata["integer"] else _tidy(v, value, f.metadata["unit"])
         return out
 
 
-def _tidy(v: float) -> float:
-    """Round off the last-digit noise of a unit conversion (12 significant digits)."""
-    return float(f"{v:.12g}")
+def _tidy(v: float, value_si: float, unit: str) -> float:
+    """Drop the last-digit noise of a unit conversion (0.49999999999999994 -> 0.5), but
+    only where the rounded value converts back to exactly the same SI value."""
+    short = float(f"{v:.12g}")
+    return short if to_si(short, unit) == value_si else float(v)

@@ -1,0 +1,112 @@
+"""The command line: documented outputs, and one clear line for every user error."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from hydrapos.cli import main
+from hydrapos.params import preset_path
+
+A2 = 0.025447  # m2, pi/4 * 0.18^2
+
+
+def run(capsys, *args):
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_steady_json_has_the_documented_keys(capsys):
+    code, out, err = run(capsys, "steady", "--preset", "paper-dn20", "--direction", "extend",
+                         "--p-in", "30.6", "--p-out", "1.67", "--json")
+    assert code == 0, err
+    rec = json.loads(out)
+    assert {"flow_lpm", "speed_mm_s", "full_stroke_s", "pressure_drops_mpa"} <= set(rec)
+    # unit conversions at the edge: speed = Q/A2, full stroke = 900 mm / speed
+    assert rec["speed_mm_s"] == pytest.approx(rec["flow_lpm"] / 60000 / A2 * 1000, rel=1e-4)
+    assert rec["full_stroke_s"] == pytest.approx(900 / rec["speed_mm_s"], rel=1e-9)
+    assert set(rec["pressure_drops_mpa"]) == {"filter", "valve_p_c2", "pipe_c2", "check_valve", "port_rodless",
+                                             "port_rod", "pipe_c1", "valve_c1_t", "return_breaker"}
+    # the inlet drops take p_in down to the rod-less chamber pressure
+    inlet = ("filter", "valve_p_c2", "pipe_c2", "check_valve", "port_rodless")
+    assert 30.6 - sum(rec["pressure_drops_mpa"][n] for n in inlet) == pytest.approx(rec["p_chamber_in_mpa"], rel=1e-9)
+
+
+def test_steady_table_and_load(capsys):
+    code, out, _ = run(capsys, "steady", "--direction", "retract", "--p-in", "20", "--p-out", "1", "--load-kn", "5")
+    assert code == 0
+    assert "paper-dn20  retract" in out and "load 5.0 kN" in out and "check valve (piloted open)" in out
+
+
+def test_sweep_covers_both_directions(capsys):
+    code, out, _ = run(capsys, "steady", "--preset", "paper-dn20", "--sweep", "5:31.5:6")
+    assert code == 0
+    rows = [line for line in out.splitlines() if line.startswith(("extend", "retract"))]
+    assert len(rows) == 12
+    assert rows[0].split()[1] == "5.00" and rows[5].split()[1] == "31.50"
+
+
+def test_sweep_json_is_a_list(capsys):
+    code, out, _ = run(capsys, "steady", "--sweep", "10:20:3", "--direction", "extend", "--json")
+    assert code == 0
+    assert [r["p_in_mpa"] for r in json.loads(out)] == pytest.approx([10, 15, 20])
+
+
+def test_params_file_wherever_preset(capsys, tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text(preset_path("paper-dn10").read_text())
+    code, out, _ = run(capsys, "steady", "--params", str(path), "--p-in", "20", "--json")
+    assert code == 0 and json.loads(out)["circuit"] == "paper-dn10"
+    code, out, _ = run(capsys, "demo", "--params", str(path))
+    assert code == 0 and "paper-dn10" in out
+    code, out, _ = run(capsys, "params", "check", str(path))
+    assert code == 0 and "valid" in out
+
+
+def test_presets_and_params_show(capsys):
+    code, out, _ = run(capsys, "presets")
+    assert code == 0 and "paper-dn10" in out and "paper-dn20" in out
+    code, out, _ = run(capsys, "params", "show", "paper-dn10")
+    assert code == 0 and tomllib.loads(out)["pipe_c1"]["diameter_mm"] == 10.0
+
+
+def test_demo_prints_the_steady_table(capsys):
+    code, out, _ = run(capsys, "demo")
+    assert code == 0
+    assert sum(line.startswith(("extend", "retract")) for line in out.splitlines()) == 14
+
+
+ERRORS = [
+    (["steady", "--p-in", "1", "--p-out", "1.67"], "must be above --p-out 1.67 MPa"),
+    (["steady", "--p-in", "2", "--p-out", "1.67", "--load-kn", "100"], "cannot move the piston (extend"),
+    (["steady", "--preset", "nope", "--p-in", "10"], "unknown preset 'nope'"),
+    (["params", "show", "nope"], "unknown preset 'nope'"),
+    (["steady", "--preset", "paper-dn20", "--params", "x.toml", "--p-in", "10"], "not both"),
+    (["steady"], "give --p-in or --sweep"),
+    (["steady", "--sweep", "5:31.5"], "START:STOP:COUNT"),
+    (["steady", "--sweep", "30:5:3"], "START <= STOP"),
+    (["steady", "--p-in", "abc"], "'abc' is not a valid float"),
+    (["steady", "--direction", "sideways", "--p-in", "10"], "sideways"),
+    (["steady", "--params", "/nonexistent/c.toml", "--p-in", "10"], "/nonexistent/c.toml: cannot read"),
+    (["frobnicate"], "No such command"),
+]
+
+
+@pytest.mark.parametrize("args, text", ERRORS)
+def test_errors_are_one_line_and_non_zero(capsys, args, text):
+    code, out, err = run(capsys, *args)
+    assert code != 0
+    assert err.count("\n") == 1 and err.startswith("hydrapos: error: ") and text in err, err
+
+
+def test_bad_parameter_file_from_a_real_process(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(preset_path("paper-dn20").read_text().replace("rod_mm = 120.0", "rod_mm = 200.0"))
+    proc = subprocess.run([sys.executable, "-m", "hydrapos", "steady", "--params", str(path), "--p-in", "10"],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip() == f"hydrapos: error: {path}: circuit.cylinder.rod_mm: rod diameter 200 mm must be < bore 180 mm"

@@ -76,7 +76,9 @@ def test_presets_and_params_show(capsys):
 def test_demo_prints_the_steady_table(capsys):
     code, out, _ = run(capsys, "demo")
     assert code == 0
-    assert sum(line.startswith(("extend", "retract")) for line in out.splitlines()) == 14
+    main(["steady", "--preset", "paper-dn20", "--sweep", "5:31.5:6"])
+    sweep = capsys.readouterr().out
+    assert out.endswith(sweep)  # the demo is, for now, exactly the documented sweep
 
 
 ERRORS = [

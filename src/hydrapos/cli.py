@@ -20,6 +20,7 @@ from hydrapos.report.steady import format_point, format_sweep, point_records
 from hydrapos.units import from_si, to_si
 
 DEFAULT_PRESET = "paper-dn20"
+DEMO_SWEEP = "5:31.5:6"  #: the test method of section 3.3: 5 ... 31.5 MPa
 
 
 def circuit_options(f):
@@ -115,16 +116,22 @@ def steady(preset, params_file, direction, p_in, p_out, load_kn, sweep, as_json)
         rec = records[0]
         click.echo(json.dumps(rec, indent=2) if as_json else format_point(rec))
         return
-    pressures = parse_sweep(sweep)
+    records = sweep_records(circuit, parse_sweep(sweep), to_si(p_out, "mpa"), f_ext, direction)
+    click.echo(json.dumps(records, indent=2) if as_json else format_sweep_block(circuit, records))
+
+
+def sweep_records(circuit: Circuit, pressures, p_out: float, f_ext: float, how: str | None = None) -> list[dict]:
+    """Operating points over inlet pressures, one direction or both (extend first)."""
     records = []
-    for how in [direction] if direction else sorted(DIRECTIONS):
-        op = solve(circuit, how, pressures, to_si(p_out, "mpa"), f_ext)
-        records += point_records(circuit, op)
-    if as_json:
-        click.echo(json.dumps(records, indent=2))
-    else:
-        click.echo(f"{circuit.name}: steady operating points, p_out {p_out:g} MPa, load {from_si(f_ext, 'kn'):g} kN")
-        click.echo(format_sweep(records))
+    for d in [how] if how else sorted(DIRECTIONS):
+        records += point_records(circuit, solve(circuit, d, pressures, p_out, f_ext))
+    return records
+
+
+def format_sweep_block(circuit: Circuit, records: list[dict]) -> str:
+    r = records[0]
+    head = f"{circuit.name}: steady operating points, p_out {r['p_out_mpa']:g} MPa, load {r['load_kn']:g} kN"
+    return f"{head}\n{format_sweep(records)}"
 
 
 def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: float) -> list[dict]:
@@ -147,17 +154,13 @@ def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: f
 @cli.command()
 @circuit_options
 def demo(preset, params_file):
-    """The main job on a built-in preset. For now: the steady table of the paper's
-    test method (section 3.3), both directions, 5 to 31.5 MPa."""
+    """The main job on a built-in preset. For now: the steady table of the paper's test
+    method (section 3.3), both directions, 5 to 31.5 MPa; the same as
+    `hydrapos steady --sweep 5:31.5:6`."""
     circuit = pick_circuit(preset, params_file)
-    pressures = to_si(np.array([5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 31.5]), "mpa")
-    p_out = to_si(1.0, "mpa")
-    records = []
-    for how in sorted(DIRECTIONS):
-        records += point_records(circuit, solve(circuit, how, pressures, p_out))
-    click.echo(f"hydrapos demo: {circuit.name} - {circuit.description}")
-    click.echo("steady operating points at p_out 1 MPa, no external load (`hydrapos steady --help` for more)\n")
-    click.echo(format_sweep(records))
+    click.echo(f"hydrapos demo: {circuit.description}\n")
+    records = sweep_records(circuit, parse_sweep(DEMO_SWEEP), 0.0, circuit.load.external_force)
+    click.echo(format_sweep_block(circuit, records))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,6 +37,7 @@ def quantity(
     lt: float | None = None,
     le: float | None = None,
     integer: bool = False,
+    source: str = "",
     default: Any = MISSING,
 ):
     """Declare a numeric parameter field.
@@ -51,10 +52,13 @@ def quantity(
         Bounds, in the *file unit* (so they read like the file).
     integer : bool
         The value must be a whole number (a count).
+    source : str
+        Where the quantity appears in the paper (table, symbol, equation); a preset's
+        ``[provenance]`` says where its *value* comes from.
     """
     if unit not in UNITS:
         raise KeyError(f"unknown unit suffix {unit!r}")
-    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "lt": lt, "le": le, "integer": integer}
+    meta = {"unit": unit, "doc": doc, "source": source, "gt": gt, "ge": ge, "lt": lt, "le": le, "integer": integer}
     return field(default=default, metadata=meta)
 
 

@@ -21,22 +21,22 @@ from hydrapos.units import to_si
 class Fluid(Params):
     """The working fluid, a 5 % oil-in-water emulsion on a longwall face."""
 
-    density: float = quantity("kg_m3", "emulsion density ρ", gt=0)
-    bulk_modulus: float = quantity("mpa", "effective bulk modulus E above ~10 MPa", gt=0)
-    kinematic_viscosity: float = quantity("mm2_s", "kinematic viscosity ν", gt=0)
+    density: float = quantity("kg_m3", "emulsion density ρ", gt=0, source="Table 1 (ρ)")
+    bulk_modulus: float = quantity("mpa", "effective bulk modulus E above ~10 MPa", gt=0, source="Table 1 (E); section 4.4")
+    kinematic_viscosity: float = quantity("mm2_s", "kinematic viscosity ν", gt=0, source="Re in Eq. (20)")
 
 
 @dataclass(frozen=True)
 class Cylinder(Params):
     """A double-acting cylinder: A2 is the rod-less (piston) area, A1 the annulus."""
 
-    bore: float = quantity("mm", "piston diameter D", gt=0)
-    rod: float = quantity("mm", "rod diameter d", gt=0)
-    stroke: float = quantity("mm", "stroke L", gt=0)
-    dead_volume_rodless: float = quantity("l", "rod-less chamber volume at x = 0, with its port", ge=0)
-    dead_volume_rod: float = quantity("l", "rod chamber volume at x = stroke, with its port", ge=0)
-    port_diameter: float = quantity("mm", "inlet/outlet port diameter d_r = d_c", gt=0)
-    port_cd: float = quantity("1", "discharge coefficient of a port", gt=0, le=1)
+    bore: float = quantity("mm", "piston diameter D", gt=0, source="Table 1 (D)")
+    rod: float = quantity("mm", "rod diameter d", gt=0, source="Table 1 (d)")
+    stroke: float = quantity("mm", "stroke L", gt=0, source="Table 1 (L)")
+    dead_volume_rodless: float = quantity("l", "rod-less chamber volume at x = 0, with its port", ge=0, source="not in the paper")
+    dead_volume_rod: float = quantity("l", "rod chamber volume at x = stroke, with its port", ge=0, source="not in the paper")
+    port_diameter: float = quantity("mm", "inlet/outlet port diameter d_r = d_c", gt=0, source="Table 1 (d_r, d_c)")
+    port_cd: float = quantity("1", "discharge coefficient of a port", gt=0, le=1, source="Eq. (3) (C_V)")
 
     def _check(self) -> None:
         if self.rod >= self.bore:
@@ -62,8 +62,8 @@ class Restriction(Params):
     catalogue's "250 L/min at 5 MPa"); or a geometry ``diameter_mm`` with ``cd``.
     """
 
-    k: float = quantity("lpm_sqrtmpa", "flow coefficient k = Q/√Δp", gt=0)
-    cracking_pressure: float = quantity("mpa", "pressure before it passes flow", ge=0, default=0.0)
+    k: float = quantity("lpm_sqrtmpa", "flow coefficient k = Q/√Δp", gt=0, source="Eq. (3) (k_p); Table 1 (h_f)")
+    cracking_pressure: float = quantity("mpa", "pressure before it passes flow", ge=0, default=0.0, source="not in the paper")
 
     _FORMS = {"k": ("k_lpm_sqrtmpa",), "rated": ("rated_flow_lpm", "rated_dp_mpa"), "geometry": ("diameter_mm", "cd")}
 
@@ -98,29 +98,29 @@ class CheckValve(Restriction):
     """Pilot-operated check valve (FDYA400/31.5): free flow to the rod-less chamber,
     reverse flow only while the C1 pilot holds it open. Diameters as Table 1 names them."""
 
-    spool_diameter: float = quantity("mm", "valve spool diameter d_f (Table 1)", gt=0, default=0.033)
-    control_piston_diameter: float = quantity("mm", "control piston diameter d_spool (Table 1)", gt=0, default=0.013)
-    ejector_rod_diameter: float = quantity("mm", "ejector rod diameter d_gan (Table 1)", gt=0, default=0.007)
+    spool_diameter: float = quantity("mm", "valve spool diameter d_f (Table 1)", gt=0, default=0.033, source="Table 1 (d_f)")
+    control_piston_diameter: float = quantity("mm", "control piston diameter d_spool (Table 1)", gt=0, default=0.013, source="Table 1 (d_spool)")
+    ejector_rod_diameter: float = quantity("mm", "ejector rod diameter d_gan (Table 1)", gt=0, default=0.007, source="Table 1 (d_gan)")
 
 
 @dataclass(frozen=True)
 class Pipe(Params):
     """A hose or pipe with joints: friction loss Eq. (19)–(20) plus local losses Eq. (21)."""
 
-    diameter: float = quantity("mm", "inner diameter d_f", gt=0)
-    length: float = quantity("m", "length l", ge=0)
-    roughness: float = quantity("mm", "absolute roughness Δ", ge=0)
-    joints: float = quantity("1", "number of joints", ge=0, integer=True)
-    joint_diameter: float = quantity("mm", "inner diameter of a joint d_ξ", gt=0)
-    joint_xi: float = quantity("1", "local loss coefficient ξ of one joint", ge=0)
+    diameter: float = quantity("mm", "inner diameter d_f", gt=0, source="Eq. (19) (d_f)")
+    length: float = quantity("m", "length l", ge=0, source="Eq. (19) (l)")
+    roughness: float = quantity("mm", "absolute roughness Δ", ge=0, source="Eq. (20) (Δ), section 2.1")
+    joints: float = quantity("1", "number of joints", ge=0, integer=True, source="Eq. (21)")
+    joint_diameter: float = quantity("mm", "inner diameter of a joint d_ξ", gt=0, source="Eq. (21) (d_ξ)")
+    joint_xi: float = quantity("1", "local loss coefficient ξ of one joint", ge=0, source="Eq. (21) (ξ)")
 
 
 @dataclass(frozen=True)
 class Pump(Params):
     """Emulsion pump station with its relief (safety) valve."""
 
-    nominal_flow: float = quantity("lpm", "nominal flow Q", gt=0)
-    relief_pressure: float = quantity("mpa", "relief valve setting p_set", gt=0)
+    nominal_flow: float = quantity("lpm", "nominal flow Q", gt=0, source="Table 1 (Q), Table 2")
+    relief_pressure: float = quantity("mpa", "relief valve setting p_set", gt=0, source="Table 1 (p_set)")
 
 
 @dataclass(frozen=True)
@@ -130,10 +130,10 @@ class Load(Params):
     ``external_force`` is positive when it pushes the rod in (opposes extension).
     """
 
-    mass: float = quantity("kg", "moving mass m", ge=0)
-    static_friction: float = quantity("kn", "static (break-away) friction F2", ge=0)
-    coulomb_friction: float = quantity("kn", "Coulomb (sliding) friction F1", ge=0)
-    external_force: float = quantity("kn", "external force on the rod, + pushes it in", default=0.0)
+    mass: float = quantity("kg", "moving mass m", ge=0, source="Table 1 (m), Eq. (2)")
+    static_friction: float = quantity("kn", "static (break-away) friction F2", ge=0, source="Table 1 (F2)")
+    coulomb_friction: float = quantity("kn", "Coulomb (sliding) friction F1", ge=0, source="Table 1 (F1)")
+    external_force: float = quantity("kn", "external force on the rod, + pushes it in", default=0.0, source="Eq. (2) (F)")
 
     def _check(self) -> None:
         if self.coulomb_friction > self.static_friction:

@@ -136,7 +136,7 @@ def test_dataclasses_check_bounds_when_built_in_code():
 def test_every_field_declares_unit_bounds_and_source():
     import hydrapos.params.circuit as pc
 
-    for cls in (pc.Fluid, pc.Cylinder, pc.Restriction, pc.CheckValve, pc.Pipe, pc.Pump, pc.Load):
+    for cls in (pc.Fluid, pc.Cylinder, pc.Restriction, pc.DirectionalValve, pc.CheckValve, pc.Pipe, pc.Pump, pc.Load):
         for f in dataclasses.fields(cls):
             m = f.metadata
             assert m["unit"] and m["doc"] and m["source"], f"{cls.__name__}.{f.name}"

@@ -29,6 +29,7 @@ UNITS: dict[str, tuple[float, str, str]] = {
     "kg": (1.0, "kg", "kg"),
     "kg_m3": (1.0, "kg/m³", "kg/m³"),
     "mm2_s": (1.0e-6, "m²/s", "mm²/s"),
+    "mm_s": (1.0e-3, "m/s", "mm/s"),
     "s": (1.0, "s", "s"),
     "ms": (1.0e-3, "s", "ms"),
     "1": (1.0, "1", "-"),

@@ -50,6 +50,8 @@ def quantity(
         What the quantity is.
     gt, ge, lt, le : float, optional
         Bounds, in the *file unit* (so they read like the file).
+    default : float, optional
+        Default value in **SI** (like the stored value), for quantities a file may omit.
     integer : bool
         The value must be a whole number (a count).
     source : str

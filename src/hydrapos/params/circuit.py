@@ -24,6 +24,10 @@ class Fluid(Params):
     density: float = quantity("kg_m3", "emulsion density ρ", gt=0, source="Table 1 (ρ)")
     bulk_modulus: float = quantity("mpa", "effective bulk modulus E above ~10 MPa", gt=0, source="Table 1 (E); section 4.4")
     kinematic_viscosity: float = quantity("mm2_s", "kinematic viscosity ν", gt=0, source="Re in Eq. (20)")
+    air_fraction: float = quantity(
+        "1", "volume fraction of entrained air at atmospheric pressure (softens E at low pressure)",
+        ge=0, lt=0.5, source="section 4.4: E falls at low pressure", default=0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -94,13 +98,41 @@ class Restriction(Params):
 
 
 @dataclass(frozen=True)
+class DirectionalValve(Restriction):
+    """One 3/2 poppet section of the electro-hydraulic directional valve (FHS400/31.5).
+
+    ``k`` is the coefficient of the fully open P→C or C→T path (Table 1: 250 L/min at
+    5 MPa). Energised, the section opens P→C and closes C→T; de-energised the reverse.
+    After a command the spool waits ``dead_time``, then moves over ``opening_time`` or
+    ``closing_time``.
+    """
+
+    dead_time: float = quantity("ms", "delay from command to spool motion", ge=0, source="not in the paper", default=0.02)
+    opening_time: float = quantity("ms", "spool travel time when energised", gt=0, source="not in the paper", default=0.03)
+    closing_time: float = quantity("ms", "spool travel time when de-energised", gt=0, source="not in the paper", default=0.04)
+    gallery_volume: float = quantity("l", "internal volume of one port (P, C1, C2 or T)", gt=0, source="not in the paper", default=5e-5)
+
+
+@dataclass(frozen=True)
 class CheckValve(Restriction):
     """Pilot-operated check valve (FDYA400/31.5): free flow to the rod-less chamber,
-    reverse flow only while the C1 pilot holds it open. Diameters as Table 1 names them."""
+    reverse flow only while the C1 pilot pushes it open.
 
-    spool_diameter: float = quantity("mm", "valve spool diameter d_f (Table 1)", gt=0, default=0.033, source="Table 1 (d_f)")
-    control_piston_diameter: float = quantity("mm", "control piston diameter d_spool (Table 1)", gt=0, default=0.013, source="Table 1 (d_spool)")
-    ejector_rod_diameter: float = quantity("mm", "ejector rod diameter d_gan (Table 1)", gt=0, default=0.007, source="Table 1 (d_gan)")
+    Table 1 gives three diameters. hydrapos reads the 33 mm "valve spool" as the pilot
+    (control) piston the C1 pressure acts on and the 13 mm "control piston" as the poppet
+    seat the locked pressure acts on; the other reading (pilot area 0.16 of the seat) could
+    not open the valve in the paper's own retraction. See docs/theory.md.
+    """
+
+    pilot_piston_diameter: float = quantity("mm", "pilot piston pushed by the C1 pressure", gt=0, source="Table 1 (d_f)", default=0.033)
+    seat_diameter: float = quantity("mm", "poppet seat the locked pressure acts on", gt=0, source="Table 1 (d_spool)", default=0.013)
+    ejector_rod_diameter: float = quantity("mm", "ejector rod between pilot piston and poppet", gt=0, source="Table 1 (d_gan)", default=0.007)
+    pilot_span: float = quantity("mpa", "rise of pilot pressure from cracking to fully open", gt=0, source="not in the paper", default=1e6)
+    volume: float = quantity("l", "internal volume upstream of the seat", gt=0, source="not in the paper", default=5e-5)
+
+    def _check(self) -> None:
+        if self.ejector_rod_diameter >= self.seat_diameter:
+            raise BoundError("ejector_rod_diameter", "must be < the seat diameter")
 
 
 @dataclass(frozen=True)
@@ -113,6 +145,15 @@ class Pipe(Params):
     joints: float = quantity("1", "number of joints", ge=0, integer=True, source="Eq. (21)")
     joint_diameter: float = quantity("mm", "inner diameter of a joint d_ξ", gt=0, source="Eq. (21) (d_ξ)")
     joint_xi: float = quantity("1", "local loss coefficient ξ of one joint", ge=0, source="Eq. (21) (ξ)")
+    wall_modulus: float = quantity(
+        "mpa", "effective bulk modulus of the hose wall (its expansion under pressure)",
+        gt=0, source="not in the paper", default=1e12,
+    )
+
+    @property
+    def volume(self) -> float:
+        """Inner volume π/4·d²·l [m³]."""
+        return math.pi / 4.0 * self.diameter**2 * self.length
 
 
 @dataclass(frozen=True)
@@ -121,6 +162,15 @@ class Pump(Params):
 
     nominal_flow: float = quantity("lpm", "nominal flow Q", gt=0, source="Table 1 (Q), Table 2")
     relief_pressure: float = quantity("mpa", "relief valve setting p_set", gt=0, source="Table 1 (p_set)")
+    relief_override: float = quantity(
+        "mpa", "rise from the relief valve's opening to passing the full nominal flow at p_set",
+        gt=0, source="not in the paper", default=1e6,
+    )
+    volume: float = quantity("l", "volume of the pump outlet and manifold", gt=0, source="not in the paper", default=1e-3)
+
+    def _check(self) -> None:
+        if self.relief_override >= self.relief_pressure:
+            raise BoundError("relief_override", "must be < the relief pressure")
 
 
 @dataclass(frozen=True)
@@ -134,6 +184,10 @@ class Load(Params):
     static_friction: float = quantity("kn", "static (break-away) friction F2", ge=0, source="Table 1 (F2)")
     coulomb_friction: float = quantity("kn", "Coulomb (sliding) friction F1", ge=0, source="Table 1 (F1)")
     external_force: float = quantity("kn", "external force on the rod, + pushes it in", default=0.0, source="Eq. (2) (F)")
+    stribeck_velocity: float = quantity(
+        "mm_s", "speed over which friction falls from static to Coulomb", gt=0,
+        source="not in the paper", default=0.01,
+    )
 
     def _check(self) -> None:
         if self.coulomb_friction > self.static_friction:
@@ -151,17 +205,22 @@ class Circuit(Params):
     ``filter`` (k2''), ``valve`` — each 3/2 section of the directional valve, P→C and
     C→T alike — (k2' for the C2 section, k1 for the C1 section), ``check_valve`` (k2),
     ``return_breaker`` (k1'), ``pipe_c2`` (valve C2 → check valve → rod-less chamber),
-    ``pipe_c1`` (valve C1 → rod chamber).
+    ``pipe_c1`` (valve C1 → rod chamber), ``supply_line`` (pump → main inlet, where
+    p_in is measured), ``return_line`` (main return, where p_out is measured → tank).
+    The supply and return lines matter to the simulator; the steady model starts and
+    ends at p_in and p_out.
     """
 
     fluid: Fluid
     cylinder: Cylinder
     filter: Restriction
-    valve: Restriction
+    valve: DirectionalValve
     check_valve: CheckValve
     return_breaker: Restriction
     pipe_c2: Pipe
     pipe_c1: Pipe
+    supply_line: Pipe
+    return_line: Pipe
     pump: Pump
     load: Load
     name: str = ""

@@ -1,0 +1,1 @@
+"""The time-domain plant of the advancing circuit: a compiled, vectorised simulator."""

@@ -73,7 +73,8 @@ from hydrapos.sim.layout import (
     PIPE_VOL,
 )
 
-MAX_NEWTON = 12
+MAX_NEWTON = 20
+LINE_SEARCH_AFTER = 4  # Newton iterations before the line search is switched on
 STOP_TOL = 5e-5  # m: "at the stop" for steps that run until a stop
 STOP_SPEED = 1e-3  # m/s
 
@@ -114,6 +115,21 @@ def _cracking(dp, crack, k, dptr):
     q, g = _orifice(x, k, dptr)
     h, dh = _smoothstep(x / CRACK_SPAN)
     return q * h, g * h + q * dh / CRACK_SPAN
+
+
+@njit(cache=True, inline="always")
+def _relief(p0, prm):
+    """Relief valve at the pump: a linear characteristic that opens at p_set − override and
+    passes the pump's nominal flow at p_set; the first tenth of the override is rounded (C¹)
+    so that Newton does not cycle on it. Returns (Q, dQ/dp)."""
+    g_rel = prm[P_Q_PUMP] / prm[P_OVERRIDE]
+    over = p0 - (prm[P_P_SET] - prm[P_OVERRIDE])
+    w_rel = 0.1 * prm[P_OVERRIDE]
+    if over <= 0.0:
+        return 0.0, 0.0
+    if over < w_rel:
+        return g_rel * over * over / (2.0 * w_rel), g_rel * over / w_rel
+    return g_rel * (over - 0.5 * w_rel), g_rel
 
 
 @njit(cache=True, inline="always")
@@ -283,17 +299,7 @@ def _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, e
     ramp = prm[P_RAMP_T]
     q_pump = prm[P_Q_PUMP] * (min(t1 / ramp, 1.0) if ramp > 0.0 else 1.0)
     f[0] += q_pump
-    # linear characteristic: opens at p_set − override, full nominal flow at p_set; the
-    # first tenth of the override is rounded (C¹) so that Newton does not cycle on it
-    g_rel = prm[P_Q_PUMP] / prm[P_OVERRIDE]
-    over = p[0] - (prm[P_P_SET] - prm[P_OVERRIDE])
-    w_rel = 0.1 * prm[P_OVERRIDE]
-    if over <= 0.0:
-        q_rel, dq_rel = 0.0, 0.0
-    elif over < w_rel:
-        q_rel, dq_rel = g_rel * over * over / (2.0 * w_rel), g_rel * over / w_rel
-    else:
-        q_rel, dq_rel = g_rel * (over - 0.5 * w_rel), g_rel
+    q_rel, dq_rel = _relief(p[0], prm)
     _link(f, jac, 0, -1, q_rel, dq_rel, dt, want_jac)
     # directional valve: C2 section (extend) and C1 section (retract), filter on P
     kv = prm[P_K_VALVE]
@@ -444,36 +450,92 @@ def _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, e
     flows[8] = q_pump
 
 
+@njit(cache=True, inline="always")
+def _limited_update(prm, y, dx, d):
+    """The Newton update d = −dx with the safeguards of the state's physics; returns the
+    largest ratio of |d| to its tolerance, and the index of that state."""
+    p_atm = prm[P_P_ATM]
+    vreg = prm[P_V_REG]
+    stroke = prm[P_STROKE]
+    worst = 0
+    worst_ratio = 0.0
+    for i in range(N_STATE):
+        di = -dx[i]
+        if i < 10:
+            tol = 10.0 + 1e-8 * abs(y[i])
+            floor = -p_atm + 0.5 * (y[i] + p_atm)  # never step below half the absolute pressure
+            if y[i] + di < floor:
+                di = floor - y[i]
+        elif i < 14:
+            tol = 1e-10 + 1e-8 * abs(y[i])
+        elif i == 14:
+            tol = 1e-10
+            # the end stops are a kink on the scale of one step's travel: a step that would
+            # leave a stop it is pressed into ends on the stop's face first, or Newton cycles
+            if y[i] > stroke and y[i] + di < stroke:
+                di = stroke - y[i]
+            elif y[i] < 0.0 and y[i] + di > 0.0:
+                di = -y[i]
+        else:
+            tol = 1e-7
+            # friction is a steep tanh near v = 0, on which plain Newton overshoots and
+            # cycles: a step that would reverse the speed stops at v = 0 first, where the
+            # Jacobian sees the whole slope
+            if y[i] * (y[i] + di) < 0.0 and abs(y[i] + di) > vreg:
+                di = -y[i]
+        d[i] = di
+        ratio = abs(di) / tol
+        if ratio > worst_ratio:
+            worst_ratio = ratio
+            worst = i
+    return worst_ratio, worst
+
+
+@njit(cache=True, inline="always")
+def _scaled_norm(r, scale):
+    s = 0.0
+    for i in range(N_STATE):
+        v = r[i] * scale[i]
+        s += v * v
+    return math.sqrt(s)
+
+
 @njit(cache=True)
 def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, stats, lu_dt):
     """One backward-Euler step of length dt ending at t1; y is updated in place.
 
-    Modified Newton: the LU factors of the Jacobian (``lu``, ``perm``) are kept across
-    steps while they still converge fast, and refreshed when the iteration slows
-    (``lu_dt[0]`` holds the step they were made for, 0 when stale). The first guess is
-    the last step's rate ``slope`` extrapolated. ``w1`` (8, 16) and ``w2`` (16, 16) are
-    work space. Returns 0, or 1 + the index of the state that kept Newton from converging.
+    Modified Newton with a backtracking line search: the LU factors of the Jacobian
+    (``lu``, ``perm``; ``lu_dt[0]`` the step they were made for, 0 when stale) are kept
+    across steps while they converge fast and refreshed when the iteration slows; a step
+    that does not reduce the residual (scaled by the Jacobian's diagonal) is halved, which
+    keeps Newton from cycling on a valve that cracks open. The first guess is the last
+    step's rate ``slope`` extrapolated. ``w1`` (11, 16) and ``w2`` (16, 16) are work space.
+    Returns 0, or 1 + the index of the state that kept Newton from converging.
     """
     yn, m_old, r, dx, f, vr, vh, ew = w1[0], w1[1], w1[2], w1[3], w1[4], w1[5], w1[6], w1[7]
+    d, yt, scale = w1[8], w1[9], w1[10]
     jac = w2
     for i in range(N_STATE):
         yn[i] = y[i]
         y[i] += slope[i] * dt
+    if y[15] * yn[15] < 0.0:  # never predict a reversal: friction changes sign there
+        y[15] = 0.0
     alpha = prm[P_AIR] + prm[P_AIR_MIN]
     _volumes(prm, yn[14], vr, vh, ew)
     for i in range(10):
         m_old[i], _, _ = _content(yn[i], vr[i], vh[i], ew[i], prm[P_E_LIQ], alpha, prm[P_P_ATM])
-    p_atm = prm[P_P_ATM]
-    vreg = prm[P_V_REG]
     stats[1] += 1
     last = 1e300
     worst = 0
-    for _ in range(MAX_NEWTON):
+    have_r = False
+    for it in range(MAX_NEWTON):
         stats[0] += 1
         refresh = lu_dt[0] != dt
-        _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, ew, f, refresh)
+        if refresh or not have_r:
+            _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, ew, f, refresh)
         if refresh:
             for i in range(N_STATE):
+                scale[i] = 1.0 / max(abs(jac[i, i]), 1e-300)
                 for j in range(N_STATE):
                     lu[i, j] = jac[i, j]
             if not _lu_factor(lu, N_STATE, perm, cols):
@@ -482,56 +544,40 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
             lu_dt[0] = dt
             stats[2] += 1
         _lu_substitute(lu, perm, r, dx, N_STATE)
-        done = True
-        worst = 0
-        worst_ratio = 0.0
-        for i in range(N_STATE):
-            d = -dx[i]
-            if i < 10:
-                tol = 10.0 + 1e-8 * abs(y[i])
-                floor = -p_atm + 0.5 * (y[i] + p_atm)  # never step below half the absolute pressure
-                if y[i] + d < floor:
-                    d = floor - y[i]
-            elif i < 14:
-                tol = 1e-10 + 1e-8 * abs(y[i])
-            elif i == 14:
-                tol = 1e-10
-                # the end stops are a kink on the scale of one step's travel: a step that
-                # would leave a stop it is pressed into ends on the stop's face first,
-                # or Newton cycles between contact and no contact
-                stroke = prm[P_STROKE]
-                if y[i] > stroke and y[i] + d < stroke:
-                    d = stroke - y[i]
-                elif y[i] < 0.0 and y[i] + d > 0.0:
-                    d = -y[i]
-            else:
-                tol = 1e-7
-                # friction is a steep tanh near v = 0, on which plain Newton overshoots and
-                # cycles: a step that would reverse the speed stops at v = 0 first, where the
-                # Jacobian sees the whole slope; and no step exceeds the speed's own scale
-                if y[i] * (y[i] + d) < 0.0 and abs(y[i] + d) > vreg:
-                    d = -y[i]
-                lim = 0.5 * abs(y[i]) + 4.0 * vreg
-                if d > lim:
-                    d = lim
-                elif d < -lim:
-                    d = -lim
-            y[i] += d
-            ratio = abs(d) / tol
-            if ratio > 1.0:
-                done = False
-                if ratio > worst_ratio:
-                    worst_ratio = ratio
-                    worst = i
-        if done:
+        worst_ratio, worst = _limited_update(prm, y, dx, d)
+        # a stale Jacobian can make a first update look small while the error is not:
+        # accept it only well inside the tolerance
+        if worst_ratio <= (1.0 if (refresh or it > 0) else 0.1):
             for i in range(N_STATE):
+                y[i] += d[i]
                 slope[i] = (y[i] - yn[i]) / dt
             return 0
+        # after a few plain iterations, backtracking: accept the first fraction of the
+        # step that reduces the residual (plain Newton is faster while it works)
+        norm0 = _scaled_norm(r, scale)
+        lam = 1.0
+        found = False
+        for _ls in range(6 if it >= LINE_SEARCH_AFTER else 0):
+            for i in range(N_STATE):
+                yt[i] = y[i] + lam * d[i]
+            _evaluate(prm, yt, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, ew, f, False)
+            if _scaled_norm(r, scale) < (1.0 - 1e-4 * lam) * norm0:
+                found = True
+                break
+            lam *= 0.5
+        if not found:  # no line search yet, or none found: take the (safeguarded) full step
+            lam = 1.0
+            for i in range(N_STATE):
+                yt[i] = y[i] + d[i]
+            _evaluate(prm, yt, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, ew, f, False)
+        for i in range(N_STATE):
+            y[i] = yt[i]
+        have_r = True
         # stale factors converge linearly: refresh them whenever the error shrinks slowly
-        # (so that near a switching event this becomes Newton's method proper)
-        if worst_ratio > 0.2 * last:
+        # or the full step was refused (so near a switching event this is Newton proper)
+        if lam < 1.0 or worst_ratio > 0.2 * last:
             lu_dt[0] = 0.0
-        last = worst_ratio
+        last = worst_ratio * lam
     for i in range(N_STATE):  # leave the state as it was, for a retry with shorter steps
         y[i] = yn[i]
         slope[i] = 0.0
@@ -576,7 +622,7 @@ def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_du
     dt = sample_dt / substeps
     rlen = ring.shape[1]
     flows = np.zeros(9)
-    w1 = np.zeros((8, N_STATE))
+    w1 = np.zeros((11, N_STATE))
     w2 = np.zeros((N_STATE, N_STATE))
     lu = np.zeros((N_STATE, N_STATE))
     perm = np.zeros(N_STATE, dtype=np.int64)
@@ -643,6 +689,9 @@ def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_du
                     o[j] = y[j]
                 for j in range(8):
                     o[N_STATE + j] = flows[j]
+                # the relief flow at the accepted state, so that the boundary flows of the
+                # log balance the fluid content exactly (the others are states or exact)
+                o[N_STATE], _ = _relief(y[0], prm)
                 o[N_STATE + 8] = spool[i, 0]
                 o[N_STATE + 9] = spool[i, 1]
                 o[N_STATE + 10] = cmd

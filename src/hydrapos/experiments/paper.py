@@ -1,0 +1,293 @@
+"""The paper's simulation studies and its bench test method, on the hydrapos plant.
+
+Each experiment writes its data (Parquet, CSV) and figures (PNG) into one folder and
+returns the paths it wrote. They are registered in :data:`EXPERIMENTS` by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from hydrapos.params import Circuit, load_preset
+from hydrapos.physics.operating_point import solve
+from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.result import SimResult
+from hydrapos.units import LPM, MPA, from_si
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _progress(iterable, desc: str, total: int | None = None):
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, total=total, unit="run", disable=None, leave=False)
+
+
+def _with_pipes(c: Circuit, diameter: float, name: str) -> Circuit:
+    pipes = {p: dataclasses.replace(getattr(c, p), diameter=diameter, joint_diameter=diameter) for p in ("pipe_c1", "pipe_c2")}
+    return dataclasses.replace(c, name=name, **pipes)
+
+
+# ---------------------------------------------------------------- paper-fig6
+
+FIG6_SCHEDULE = [Step(0, 2.0), Step(1, 10.0, True), Step(0, 3.0), Step(-1, 10.0, True), Step(0, 2.0)]
+
+
+def fig6_cycle(seed: int = 6) -> SimResult:
+    """The 31.5 MPa, 400 L/min, no-load cycle of Fig. 6 (DN20 preset): hold 2 s, extend to
+    the stop, hold 3 s, retract to the stop, hold 2 s."""
+    plant = Plant(load_preset("paper-dn20"), supply_pressure=31.5 * MPA, seed=seed)
+    return plant.run(FIG6_SCHEDULE, metadata={"experiment": "paper-fig6"})[0]
+
+
+def paper_fig6(out: Path) -> list[Path]:
+    r = fig6_cycle()
+    data = r.to_parquet(out / "fig6.parquet")
+    plt = _figure()
+    fig, ax = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    t = r.time
+    ax[0].plot(t, r.measured["x"] * 1e3, color="0.6", lw=0.5, label="laser sensor")
+    ax[0].plot(t, r.true["x"] * 1e3, lw=1.3, label="simulated")
+    ax[0].set_ylabel("(a) displacement [mm]")
+    q_out = r.true["q_return_valve"] * 60000
+    ax[1].plot(t, q_out, lw=1.0, label="valve outlet flow (T port)")
+    ax[1].plot(t, r.measured["flow"] * 60000, lw=1.0, label="return flowmeter, 1 s mean")
+    # point B of Fig. 6b: the spike as the valve returns to the middle after full extension
+    hold = np.flatnonzero((r.valve_cmd[:-1] == 1) & (r.valve_cmd[1:] == 0))
+    if hold.size:
+        i0 = hold[0]
+        win = slice(i0, i0 + 2000)
+        ib = i0 + int(np.argmax(q_out[win]))
+        ax[1].annotate("B: C2 line vents to T", (t[ib], q_out[ib]), xytext=(t[ib] + 1.0, q_out[ib] + 60),
+                       arrowprops={"arrowstyle": "->"}, fontsize=8)
+    ax[1].set_ylabel("(b) flow [L/min]")
+    for key, label in (("p_in", "P (inlet)"), ("p_c1", "C1"), ("p_c2", "C2"), ("p_rod", "rod chamber"),
+                       ("p_rodless", "rod-less chamber")):
+        ax[2].plot(t, r.true[key] / 1e6, lw=0.9, label=label)
+    ax[2].set_ylabel("(c) pressure [MPa]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle("paper-fig6: 31.5 MPa, 400 L/min, no load (DN20 preset)")
+    fig.tight_layout()
+    png = out / "fig6.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return [data, png]
+
+
+# ---------------------------------------------------------------- paper-fig7 and -fig8
+
+#: component drops from node pressures while extending: label -> (upstream, downstream)
+DROPS_EXTEND = {
+    "directional valve P->C2 (with filter)": ("p_in", "p_c2"),
+    "inlet pipeline (pipe C2)": ("p_c2", "p_cv"),
+    "check valve and rod-less port": ("p_cv", "p_rodless"),
+    "rod port": ("p_rod", "p_c1b"),
+    "outlet pipeline (pipe C1)": ("p_c1b", "p_c1"),
+    "directional valve C1->T": ("p_c1", "p_t"),
+    "return circuit breaker": ("p_t", "p_out"),
+}
+RAMP_FLOW = 500.0 * LPM
+RAMP_TIME = 25.0
+RAMP_STROKE = 5.0  # m: long enough that the 25 s ramp never reaches the stop
+
+
+def ramp_runs(circuits: list[Circuit]) -> list[SimResult]:
+    """Extension while the pump flow ramps 0 -> 500 L/min over 25 s (Figs. 7-8).
+
+    The cylinder's stroke is lengthened to 5 m so that the ramp never reaches a stop, and
+    the relief stays at 31.5 MPa: beyond the flow the circuit accepts at that pressure the
+    relief takes the surplus, as on the bench.
+    """
+    long = [dataclasses.replace(c, cylinder=dataclasses.replace(c.cylinder, stroke=RAMP_STROKE)) for c in circuits]
+    plant = Plant(long, supply_pressure=31.5 * MPA, pump_flow=RAMP_FLOW, pump_ramp_time=RAMP_TIME, seed=7)
+    return plant.run([Step(1, RAMP_TIME)], metadata={"experiment": "flow ramp"})
+
+
+def _drop_table(r: SimResult):
+    import pandas as pd
+
+    cols = {"time_s": r.time, "supply_flow_lpm": r.true["q_pump"] * 60000,
+            "cylinder_flow_lpm": r.true["q_check"] * 60000}
+    for label, (a, b) in DROPS_EXTEND.items():
+        cols[f"dp {label} [MPa]"] = (r.true[a] - r.true[b]) / 1e6
+    return pd.DataFrame(cols)
+
+
+def paper_fig7(out: Path) -> list[Path]:
+    circuits = [load_preset("paper-dn10"), load_preset("paper-dn20")]
+    results = ramp_runs(circuits)
+    plt = _figure()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5), sharey=False)
+    paths = []
+    for a, c, r in zip(ax, circuits, results):
+        table = _drop_table(r)
+        path = out / f"fig7-{c.name}.parquet"
+        table.to_parquet(path, index=False)
+        paths.append(path)
+        q = table["cylinder_flow_lpm"]
+        for label in DROPS_EXTEND:
+            a.plot(q, np.sqrt(np.maximum(table[f"dp {label} [MPa]"], 0.0)), lw=1.0, label=label)
+        a.set_title(c.name)
+        a.set_xlabel("flow into the cylinder [L/min]")
+        a.set_ylabel("sqrt(pressure drop) [sqrt(MPa)]")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle("paper-fig7: supply flow ramped 0 -> 500 L/min in 25 s, extending")
+    fig.tight_layout()
+    png = out / "fig7.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return paths + [png]
+
+
+FIG8_DIAMETERS_MM = (10, 16, 20, 25, 32, 40)
+
+
+def paper_fig8(out: Path) -> list[Path]:
+    base = load_preset("paper-dn20")
+    circuits = [_with_pipes(base, d * 1e-3, f"DN{d}") for d in FIG8_DIAMETERS_MM]
+    results = ramp_runs(circuits)
+    plt = _figure()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    import pandas as pd
+
+    frames = []
+    for c, r in zip(circuits, results):
+        t = _drop_table(r)
+        t.insert(0, "pipe", c.name)
+        frames.append(t)
+        q = t["cylinder_flow_lpm"]
+        ax[0].plot(q, np.sqrt(np.maximum(t["dp inlet pipeline (pipe C2) [MPa]"], 0)), label=c.name)
+        ax[1].plot(t["cylinder_flow_lpm"] * base.cylinder.area_rod / base.cylinder.area_rodless,
+                   np.sqrt(np.maximum(t["dp outlet pipeline (pipe C1) [MPa]"], 0)), label=c.name)
+    ax[0].set_xlabel("flow into the cylinder [L/min]")
+    ax[0].set_ylabel("sqrt(inlet pipeline drop) [sqrt(MPa)]")
+    ax[1].set_xlabel("flow out of the cylinder [L/min]")
+    ax[1].set_ylabel("sqrt(outlet pipeline drop) [sqrt(MPa)]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle("paper-fig8: connecting pipelines DN10 to DN40, supply flow ramped 0 -> 500 L/min")
+    fig.tight_layout()
+    data = out / "fig8.parquet"
+    pd.concat(frames).to_parquet(data, index=False)
+    png = out / "fig8.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return [data, png]
+
+
+# ---------------------------------------------------------------- bench-sweep
+
+SWEEP_PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
+SWEEP_SCHEDULE = [Step(0, 1.0), Step(1, 120.0, True), Step(0, 1.0), Step(-1, 150.0, True), Step(0, 1.0)]
+
+
+def steady_points(r: SimResult, circuit: Circuit, pipe: str, window=(0.2, 0.8)) -> list[dict]:
+    """Average each steady stroke of a log into an operating point (DATA.md §2).
+
+    The steady part of a stroke is where the *measured* position lies between 20 % and
+    80 % of the stroke; there p_in and p_out are averaged and the flow on the
+    high-pressure side is A·dL/dt (Eq. 31), dL/dt fitted by least squares to the
+    displacement sensor.
+    """
+    rows = []
+    stroke = circuit.cylinder.stroke
+    for cmd, direction, area in ((1, "extend", circuit.cylinder.area_rodless), (-1, "retract", circuit.cylinder.area_rod)):
+        x = r.measured["x"]
+        sel = (r.valve_cmd == cmd) & (x > window[0] * stroke) & (x < window[1] * stroke)
+        if sel.sum() < 200:
+            continue
+        slope = np.polyfit(r.time[sel], x[sel], 1)[0]
+        rows.append({
+            "pipe": pipe,
+            "direction": direction,
+            "p_in_mpa": float(from_si(r.measured["p_in"][sel].mean(), "mpa")),
+            "p_out_mpa": float(from_si(r.measured["p_out"][sel].mean(), "mpa")),
+            "flow_lpm": float(from_si(abs(slope) * area, "lpm")),
+            "load_kn": float(from_si(r.true["f_ext"][sel].mean(), "kn")),
+        })
+    return rows
+
+
+def bench_sweep_runs(seed: int = 33) -> list[tuple[str, float, Circuit, SimResult]]:
+    """Full-stroke extend and retract at 5 ... 30 MPa, DN10 and DN20 (section 3.3)."""
+    jobs = [(name, p) for name in ("paper-dn10", "paper-dn20") for p in SWEEP_PRESSURES_MPA]
+    runs = []
+    for i, (name, p) in enumerate(_progress(jobs, "bench-sweep")):
+        c = load_preset(name)
+        plant = Plant(c, supply_pressure=p * MPA, seed=seed + i)
+        r = plant.run(SWEEP_SCHEDULE, metadata={"experiment": "bench-sweep"})[0]
+        r.metadata["cylinder"] = f"{name}-{p:g}MPa"
+        runs.append((name, p, c, r))
+    return runs
+
+
+def bench_sweep(out: Path) -> list[Path]:
+    import pandas as pd
+
+    runs = bench_sweep_runs()
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    points, paths = [], []
+    for name, p, c, r in runs:
+        paths.append(r.to_parquet(logs / f"{name}-{p:g}MPa.parquet"))
+        points += steady_points(r, c, name.split("-")[-1].upper())
+    table = pd.DataFrame(points)
+    csv = out / "operating_points.csv"
+    table.to_csv(csv, index=False, float_format="%.4f")
+    plt = _figure()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    for a, direction in zip(ax, ("extend", "retract")):
+        for name in ("paper-dn10", "paper-dn20"):
+            pipe = name.split("-")[-1].upper()
+            sub = table[(table.pipe == pipe) & (table.direction == direction)]
+            a.plot(sub.p_in_mpa, sub.flow_lpm, "o", label=f"{pipe} simulated bench")
+            c = load_preset(name)
+            p_in = np.linspace(sub.p_in_mpa.min(), sub.p_in_mpa.max(), 50) * MPA
+            p_out = np.interp(p_in, sub.p_in_mpa * MPA, sub.p_out_mpa * MPA)
+            a.plot(p_in / MPA, solve(c, direction, p_in, p_out).flow / LPM, "-", lw=1, label=f"{pipe} steady model")
+        a.set_title(direction)
+        a.set_xlabel("p_in [MPa]")
+        a.set_ylabel("flow [L/min]")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle("bench-sweep: steady operating points from full strokes (Eq. 31)")
+    fig.tight_layout()
+    png = out / "bench-sweep.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return [csv, png] + paths
+
+
+EXPERIMENTS: dict[str, tuple[Callable[[Path], list[Path]], str]] = {
+    "paper-fig6": (paper_fig6, "31.5 MPa, 400 L/min no-load cycle: displacement, valve outlet flow, pressures"),
+    "paper-fig7": (paper_fig7, "supply flow ramp 0-500 L/min in 25 s, DN10 and DN20: sqrt(component drop) vs flow"),
+    "paper-fig8": (paper_fig8, "the same ramp for connecting pipelines DN10 to DN40"),
+    "bench-sweep": (bench_sweep, "full strokes at 5-30 MPa, DN10 and DN20: 2 kHz logs and operating points"),
+}
+
+
+def run_experiment(name: str, out: str | Path) -> list[Path]:
+    """Run the experiment called ``name`` into folder ``out`` (created); the paths written."""
+    from hydrapos.errors import HydraposError
+
+    if name not in EXPERIMENTS:
+        raise HydraposError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return EXPERIMENTS[name][0](out)

@@ -1,0 +1,106 @@
+"""Sensor models of the test bench (the paper's Table 2), turning true signals into a log.
+
+Assumptions, named here once:
+
+- a stated accuracy is a 95 % bound of Gaussian noise, so σ = accuracy / 2;
+- pressure sensors (KYB18G10M1PXCX-II): 0–40 MPa, 0.5 % of full scale, output clipped to
+  the range (a gauge reads 0 below atmospheric);
+- return flowmeter (FD-Q 50C): reports the mean of the true flow over its response time
+  (1 s on the bench, section 3.3), with 0.5 % of its 400 L/min nominal flow as noise; it
+  sits on the return of the directional valve (its T port, upstream of the breaker);
+- laser displacement sensor (DAN-10-150): ±1 mm; magnetostrictive (TMDYC): 0.1 % of its
+  900 mm range; both report the rod position, 0 = fully retracted.
+
+Same seed, same log: all noise comes from one ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hydrapos.errors import HydraposError
+
+#: displacement sensors: name -> (σ of noise [m], description)
+DISPLACEMENT_SENSORS = {
+    "laser": (0.5e-3, "laser DAN-10-150, +/-1 mm"),
+    "magnetostrictive": (0.45e-3, "magnetostrictive TMDYC, 0.1 % of 900 mm"),
+}
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """Which sensors a log carries and how noisy they are (Table 2 defaults)."""
+
+    pressure_range: float = 40.0e6  # Pa
+    pressure_accuracy: float = 0.005  # of full scale
+    flow_nominal: float = 400.0 / 60000.0  # m³/s
+    flow_accuracy: float = 0.005  # of nominal
+    flow_response_time: float = 1.0  # s
+    displacement: str = "laser"
+    noise: bool = True
+
+    def __post_init__(self):
+        if self.displacement not in DISPLACEMENT_SENSORS:
+            raise HydraposError(
+                f"unknown displacement sensor {self.displacement!r} (known: {', '.join(DISPLACEMENT_SENSORS)})"
+            )
+        if self.flow_response_time <= 0:
+            raise HydraposError("flow_response_time must be > 0 s")
+
+    @property
+    def pressure_sigma(self) -> float:
+        return self.pressure_accuracy * self.pressure_range / 2.0
+
+    @property
+    def flow_sigma(self) -> float:
+        return self.flow_accuracy * self.flow_nominal / 2.0
+
+    @property
+    def displacement_sigma(self) -> float:
+        return DISPLACEMENT_SENSORS[self.displacement][0]
+
+
+#: log channel -> true signal it measures
+PRESSURE_CHANNELS = {
+    "p_in": "p_in", "p_out": "p_out", "p_c1": "p_c1", "p_c2": "p_c2", "p_rod": "p_rod", "p_rodless": "p_rodless",
+}
+
+
+def moving_average(signal: np.ndarray, window: int, history: np.ndarray | None = None) -> np.ndarray:
+    """Mean over the last ``window`` samples along the last axis (fewer at the start, or
+    continuing from ``history``: the samples before, oldest first)."""
+    signal = np.asarray(signal, dtype=float)
+    if history is not None:
+        full = np.concatenate([history, signal], axis=-1)
+        start = history.shape[-1]
+    else:
+        full, start = signal, 0
+    c = np.cumsum(full, axis=-1)
+    c = np.concatenate([np.zeros(full.shape[:-1] + (1,)), c], axis=-1)
+    idx = np.arange(start, full.shape[-1])
+    lo = np.maximum(idx + 1 - window, 0)
+    return (c[..., idx + 1] - c[..., lo]) / (idx + 1 - lo)
+
+
+def measure(true: dict[str, np.ndarray], settings: SensorSettings, rng: np.random.Generator,
+            sample_rate: float, flow_history: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Sensor readings (SI) from true signals; arrays of any shape, time on the last axis.
+
+    ``true`` holds the pressures named in :data:`PRESSURE_CHANNELS`, ``q_return_valve``
+    (the flow through the valve's T port) and ``x``.
+    """
+    out: dict[str, np.ndarray] = {}
+    shape = np.shape(true["x"])
+    noise = settings.noise
+
+    def gauss(sigma):
+        return rng.normal(0.0, sigma, shape) if noise else 0.0
+
+    for channel, key in PRESSURE_CHANNELS.items():
+        out[channel] = np.clip(true[key] + gauss(settings.pressure_sigma), 0.0, settings.pressure_range)
+    window = max(1, int(round(settings.flow_response_time * sample_rate)))
+    out["flow"] = moving_average(true["q_return_valve"], window, flow_history) + gauss(settings.flow_sigma)
+    out["x"] = true["x"] + gauss(settings.displacement_sigma)
+    return out

@@ -163,6 +163,52 @@ def demo(preset, params_file):
     click.echo(format_sweep_block(circuit, records))
 
 
+@cli.command()
+@click.argument("scenario", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Log to write: .parquet (metadata inside) or .csv (metadata in a .json beside it).")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Also draw the run into this PNG.")
+@click.option("--no-truth", is_flag=True, help="Write only the sensor channels, not the true_* columns.")
+def simulate(scenario, output, plot, no_truth):
+    """Simulate one SCENARIO file (TOML) into a 2 kHz log (shared/DATA.md section 1)."""
+    from hydrapos.sim.scenario import load_scenario
+
+    if output.suffix not in (".parquet", ".csv"):
+        raise click.BadParameter(f"{output}: the log must end in .parquet or .csv", param_hint="-o")
+    sc = load_scenario(scenario)
+    result = sc.simulate()
+    (result.to_parquet if output.suffix == ".parquet" else result.to_csv)(output, truth=not no_truth)
+    if plot:
+        result.plot(plot, title=f"{sc.name} ({sc.circuit.name})")
+    x = result.true["x"]
+    solver = result.metadata["solver"]
+    click.echo(f"{scenario}: {len(result)} samples, {result.time[-1]:.3f} s simulated -> {output}")
+    click.echo(f"  position {x[0] * 1e3:.1f} -> {x[-1] * 1e3:.1f} mm, "
+               f"{solver['newton_iterations'] / max(solver['steps'], 1):.2f} Newton iterations per step")
+
+
+@cli.command()
+@click.argument("name", required=False)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), help="Folder for data and figures.")
+@click.option("--list", "list_only", is_flag=True, help="List the experiments.")
+def experiment(name, out_dir, list_only):
+    """Run one of the paper's studies (NAME) into a folder: Parquet data and PNG figures."""
+    from hydrapos.experiments import EXPERIMENTS, run_experiment
+
+    if list_only or name is None:
+        for key, (_, text) in EXPERIMENTS.items():
+            click.echo(f"{key:12s} {text}")
+        return
+    if out_dir is None:
+        raise click.UsageError("give --out DIR for the experiment's files")
+    paths = run_experiment(name, out_dir)
+    click.echo(f"{name}: wrote {len(paths)} files to {out_dir}")
+    for path in paths[:8]:
+        click.echo(f"  {path}")
+    if len(paths) > 8:
+        click.echo(f"  ... and {len(paths) - 8} more")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning every user error into one line and an exit code."""
     try:

@@ -74,12 +74,13 @@ from hydrapos.sim.layout import (
 )
 
 MAX_NEWTON = 20
+CONTENT_TOL = 1e-11  # m³: a node's fluid balance may miss this much per step
 LINE_SEARCH_AFTER = 4  # Newton iterations before the line search is switched on
 STOP_TOL = 5e-5  # m: "at the stop" for steps that run until a stop
 STOP_SPEED = 1e-3  # m/s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _orifice(dp, k, dptr):
     """Regularised orifice, Eq. (3): Q = k·Δp/(Δp² + δ²)^¼ → k·sign(Δp)·√|Δp| for |Δp| ≫ δ.
 
@@ -90,7 +91,7 @@ def _orifice(dp, k, dptr):
     return k * dp * r, k * r * (1.0 - dp * dp / (2.0 * u))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _smoothstep(t):
     """h(t) = 3t² − 2t³ on [0, 1] (0 below, 1 above) and h'(t): a C¹ switch, so Newton's
     method does not cycle on a valve that opens."""
@@ -104,7 +105,7 @@ def _smoothstep(t):
 CRACK_SPAN = 5.0e4  # Pa: a spring-loaded poppet goes from shut to its open law over 0.05 MPa
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _cracking(dp, crack, k, dptr):
     """A spring-loaded valve, forward only: Q = k·√(Δp − p_crack) once open (as
     ``physics.orifice.restriction_dp``), switched on with a C¹ step over the first
@@ -117,7 +118,7 @@ def _cracking(dp, crack, k, dptr):
     return q * h, g * h + q * dh / CRACK_SPAN
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _relief(p0, prm):
     """Relief valve at the pump: a linear characteristic that opens at p_set − override and
     passes the pump's nominal flow at p_set; the first tenth of the override is rounded (C¹)
@@ -132,12 +133,12 @@ def _relief(p0, prm):
     return g_rel * (over - 0.5 * w_rel), g_rel
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _series(k1, k2):
     return 1.0 / math.sqrt(1.0 / (k1 * k1) + 1.0 / (k2 * k2))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _pipe_r(q, cf, cl, ref, ed):
     """Pipe drop Δp(Q) of Eqs. (19)–(21) and dΔp/dQ: λ laminar < Re 2300 (64/Re),
     Altshul (Eq. 20) > Re 4000, linear in Re between (as physics.pipes)."""
@@ -160,7 +161,7 @@ def _pipe_r(q, cf, cl, ref, ed):
     return c * q * aq, 2.0 * aq * c + cf * dlam * aq * aq
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _content(p, v_rigid, v_hose, ewall, e_liq, alpha, p_atm):
     """Fluid content of a volume (its volume at atmospheric pressure) and d/dp.
 
@@ -176,7 +177,7 @@ def _content(p, v_rigid, v_hose, ewall, e_liq, alpha, p_atm):
     return vol / vs, (v_hose / ewall) / vs - vol * dvs / (vs * vs), vs
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _lu_factor(a, n, perm, cols):
     """LU factorisation in place with partial pivoting (multipliers below the diagonal,
     row order in ``perm``), touching only the non-zero columns of each pivot row: the
@@ -217,7 +218,7 @@ def _lu_factor(a, n, perm, cols):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _lu_substitute(a, perm, b, x, n):
     """Solve with the factors of :func:`_lu_factor`: x = A⁻¹·b."""
     for i in range(n):
@@ -234,7 +235,7 @@ def _lu_substitute(a, perm, b, x, n):
         x[i] = s / a[i, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _link(f, jac, a, b, q, g, dt, want_jac):
     """Flow q from node a to node b, dq/d(p_a − p_b) = g: into the node balances f and,
     with ``want_jac``, the Jacobian of the content residuals (a node < 0 is a boundary)."""
@@ -254,7 +255,7 @@ def _link(f, jac, a, b, q, g, dt, want_jac):
                 jac[b, a] -= dg
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _volumes(prm, x, vr, vh, ew):
     """Rigid and hose parts of the ten node volumes at piston position x."""
     half0 = 0.5 * prm[PIPE_BASE + 0 * PIPE_STRIDE + PIPE_VOL]
@@ -278,7 +279,7 @@ def _volumes(prm, x, vr, vh, ew):
     vr[9], vh[9], ew[9] = gal, half3, ew3
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, ew, f, want_jac):
     """Residual r(y) of one backward-Euler step, with ``want_jac`` its Jacobian too;
     branch flows into ``flows``."""
@@ -450,10 +451,10 @@ def _evaluate(prm, y, yn, m_old, dt, t1, s1, s2, f_ext, r, jac, flows, vr, vh, e
     flows[8] = q_pump
 
 
-@njit(cache=True, inline="always")
-def _limited_update(prm, y, dx, d):
-    """The Newton update d = −dx with the safeguards of the state's physics; returns the
-    largest ratio of |d| to its tolerance, and the index of that state."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _limited_update(prm, y, dx, d, rat, scale):
+    """The Newton update d = −dx with the safeguards of the state's physics; ``rat`` gets
+    each |d| over its tolerance. Returns the largest ratio and the index of that state."""
     p_atm = prm[P_P_ATM]
     vreg = prm[P_V_REG]
     stroke = prm[P_STROKE]
@@ -462,7 +463,9 @@ def _limited_update(prm, y, dx, d):
     for i in range(N_STATE):
         di = -dx[i]
         if i < 10:
-            tol = 10.0 + 1e-8 * abs(y[i])
+            # in fluid content, not pressure: what the node's balance may miss per step
+            # (``scale`` is 1/dr/dp of its content residual)
+            tol = min(CONTENT_TOL * scale[i], 10.0 + 1e-8 * abs(y[i]))
             floor = -p_atm + 0.5 * (y[i] + p_atm)  # never step below half the absolute pressure
             if y[i] + di < floor:
                 di = floor - y[i]
@@ -485,13 +488,14 @@ def _limited_update(prm, y, dx, d):
                 di = -y[i]
         d[i] = di
         ratio = abs(di) / tol
+        rat[i] = ratio
         if ratio > worst_ratio:
             worst_ratio = ratio
             worst = i
     return worst_ratio, worst
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _scaled_norm(r, scale):
     s = 0.0
     for i in range(N_STATE):
@@ -500,8 +504,8 @@ def _scaled_norm(r, scale):
     return math.sqrt(s)
 
 
-@njit(cache=True)
-def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, stats, lu_dt):
+@njit(cache=True, error_model="numpy")
+def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, stats, lu_dt, scale):
     """One backward-Euler step of length dt ending at t1; y is updated in place.
 
     Modified Newton with a backtracking line search: the LU factors of the Jacobian
@@ -509,11 +513,11 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
     across steps while they converge fast and refreshed when the iteration slows; a step
     that does not reduce the residual (scaled by the Jacobian's diagonal) is halved, which
     keeps Newton from cycling on a valve that cracks open. The first guess is the last
-    step's rate ``slope`` extrapolated. ``w1`` (11, 16) and ``w2`` (16, 16) are work space.
+    step's rate ``slope`` extrapolated. ``w1`` (12, 16) and ``w2`` (16, 16) are work space.
     Returns 0, or 1 + the index of the state that kept Newton from converging.
     """
     yn, m_old, r, dx, f, vr, vh, ew = w1[0], w1[1], w1[2], w1[3], w1[4], w1[5], w1[6], w1[7]
-    d, yt, scale = w1[8], w1[9], w1[10]
+    d, yt, rat, prev = w1[8], w1[9], w1[10], w1[11]
     jac = w2
     for i in range(N_STATE):
         yn[i] = y[i]
@@ -528,6 +532,7 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
     last = 1e300
     worst = 0
     have_r = False
+    stepped_back = False
     for it in range(MAX_NEWTON):
         stats[0] += 1
         refresh = lu_dt[0] != dt
@@ -544,10 +549,28 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
             lu_dt[0] = dt
             stats[2] += 1
         _lu_substitute(lu, perm, r, dx, N_STATE)
-        worst_ratio, worst = _limited_update(prm, y, dx, d)
-        # a stale Jacobian can make a first update look small while the error is not:
-        # accept it only well inside the tolerance
-        if worst_ratio <= (1.0 if (refresh or it > 0) else 0.1):
+        worst_ratio, worst = _limited_update(prm, y, dx, d, rat, scale)
+        # when is the error (not the update) inside the tolerance? With factors made at
+        # this iterate, Newton converges quadratically and the update is the error. With
+        # stale factors the iteration is linear, at a rate rho per state (the ratio of its
+        # successive updates), and the error left is rho/(1 - rho) times the update; on the
+        # first iteration rho is unknown (stale factors can shrink an update a hundredfold),
+        # so only a tiny update counts.
+        if refresh:
+            accept = worst_ratio <= 1.0
+        elif it > 0 and not stepped_back:
+            accept = True
+            for i in range(N_STATE):
+                if rat[i] > 0.01:
+                    rho = rat[i] / max(prev[i], 1e-12)
+                    if rho >= 0.5 or rat[i] * rho / (1.0 - rho) > 1.0:
+                        accept = False
+                        break
+        else:
+            accept = worst_ratio <= 0.01
+        for i in range(N_STATE):
+            prev[i] = rat[i]
+        if accept:
             for i in range(N_STATE):
                 y[i] += d[i]
                 slope[i] = (y[i] - yn[i]) / dt
@@ -573,6 +596,7 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
         for i in range(N_STATE):
             y[i] = yt[i]
         have_r = True
+        stepped_back = lam < 1.0
         # stale factors converge linearly: refresh them whenever the error shrinks slowly
         # or the full step was refused (so near a switching event this is Newton proper)
         if lam < 1.0 or worst_ratio > 0.2 * last:
@@ -585,9 +609,9 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
     return worst + 1
 
 
-@njit(cache=True)
-def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_dur, sched_until, sched_fext,
-        n_sched, sample_dt, substeps, out, n_out, err, err_t, stats):
+@njit(cache=True, error_model="numpy")
+def run(prm_all, state, slope, lu_all, perm_all, lu_dt_all, scale_all, spool, ring, ring_pos, clock, sched_cmd, sched_dur,
+        sched_until, sched_fext, n_sched, sample_dt, substeps, out, n_out, err, err_t, stats):
     """Run N circuits through their schedules of valve steps.
 
     Parameters
@@ -598,6 +622,11 @@ def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_du
         States, updated in place.
     slope : (N, 16) float64
         Each state's rate over the last step (Newton's predictor), updated in place.
+    lu_all, perm_all, lu_dt_all, scale_all : (N, 16, 16), (N, 16) int64, (N,), (N, 16)
+        Each circuit's Jacobian factors, the step they were made for (0: none) and the
+        inverse of the Jacobian's diagonal, kept
+        between calls so that stepping sample by sample follows the same Newton path as
+        one long run.
     spool : (N, 2) float64
         Spool openings of the C1 and C2 sections in [0, 1], updated in place.
     ring : (N, R) int8
@@ -622,16 +651,16 @@ def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_du
     dt = sample_dt / substeps
     rlen = ring.shape[1]
     flows = np.zeros(9)
-    w1 = np.zeros((11, N_STATE))
+    w1 = np.zeros((12, N_STATE))
     w2 = np.zeros((N_STATE, N_STATE))
-    lu = np.zeros((N_STATE, N_STATE))
-    perm = np.zeros(N_STATE, dtype=np.int64)
     cols = np.zeros(N_STATE, dtype=np.int64)
-    lu_dt = np.zeros(1)
     for i in range(n):
         prm = prm_all[i]
         y = state[i]
-        lu_dt[0] = 0.0  # a new circuit needs its own factors
+        lu = lu_all[i]
+        perm = perm_all[i]
+        lu_dt = lu_dt_all[i:i + 1]
+        scale = scale_all[i]
         n_dead = int(round(prm[P_T_DEAD] / sample_dt))
         n_dead = min(n_dead, rlen - 1)
         cap = out.shape[1]
@@ -657,15 +686,15 @@ def run(prm_all, state, slope, spool, ring, ring_pos, clock, sched_cmd, sched_du
                         else:
                             spool[i, j] = max(0.0, spool[i, j] - dt / prm[P_T_CLOSE])
                     code = _step(prm, y, dt, t1, spool[i, 0], spool[i, 1], f_ext, flows,
-                                 w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt)
+                                 w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
                     if code != 0:  # retry without the predictor (its slope is now 0) ...
                         code = _step(prm, y, dt, t1, spool[i, 0], spool[i, 1], f_ext, flows,
-                                     w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt)
+                                     w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
                     if code != 0:  # ... then as four quarter steps before giving up
                         t0 = clock[i]
                         for q in range(4):
                             code = _step(prm, y, 0.25 * dt, t0 + 0.25 * dt * (q + 1), spool[i, 0], spool[i, 1],
-                                         f_ext, flows, w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt)
+                                         f_ext, flows, w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
                             if code != 0:
                                 break
                     clock[i] = t1

@@ -115,6 +115,10 @@ class Plant:
         self.supply_pressure = supply
         self.state = np.stack([initial_state(c, x, p) for c, x, p in zip(self.circuits, x0, supply)])
         self.slope = np.zeros_like(self.state)
+        self.lu = np.zeros((count, L.N_STATE, L.N_STATE))
+        self.perm = np.zeros((count, L.N_STATE), dtype=np.int64)
+        self.lu_dt = np.zeros(count)
+        self.scale = np.zeros((count, L.N_STATE))
         self.spool = np.zeros((count, 2))
         n_dead = int(max(round(c.valve.dead_time * self.settings.sample_rate) for c in self.circuits))
         self.ring = np.zeros((count, n_dead + 2), dtype=np.int8)
@@ -134,7 +138,8 @@ class Plant:
         n_out = np.zeros(self.n, dtype=np.int64)
         err = np.zeros((self.n, 2), dtype=np.int64)
         err_t = np.zeros(self.n)
-        _run_kernel(self.prm, self.state, self.slope, self.spool, self.ring, self.ring_pos, self.clock,
+        _run_kernel(self.prm, self.state, self.slope, self.lu, self.perm, self.lu_dt,
+                    self.scale, self.spool, self.ring, self.ring_pos, self.clock,
                     cmd, dur, until, fext, n_steps, self.settings.sample_dt, self.settings.substeps,
                     out, n_out, err, err_t, self.stats)
         bad = np.flatnonzero(err[:, 0])

@@ -220,18 +220,23 @@ def _lu_factor(a, n, perm, cols):
 
 @njit(cache=True, error_model="numpy")
 def _lu_substitute(a, perm, b, x, n):
-    """Solve with the factors of :func:`_lu_factor`: x = A⁻¹·b."""
+    """Solve with the factors of :func:`_lu_factor`: x = A⁻¹·b. The factors keep the
+    Jacobian's sparsity (about 80 of 256 entries), so zero entries are skipped."""
     for i in range(n):
         x[i] = b[perm[i]]
     for i in range(1, n):
         s = x[i]
         for j in range(i):
-            s -= a[i, j] * x[j]
+            aij = a[i, j]
+            if aij != 0.0:
+                s -= aij * x[j]
         x[i] = s
     for i in range(n - 1, -1, -1):
         s = x[i]
         for j in range(i + 1, n):
-            s -= a[i, j] * x[j]
+            aij = a[i, j]
+            if aij != 0.0:
+                s -= aij * x[j]
         x[i] = s / a[i, i]
 
 
@@ -470,9 +475,9 @@ def _limited_update(prm, y, dx, d, rat, scale):
             if y[i] + di < floor:
                 di = floor - y[i]
         elif i < 14:
-            tol = 1e-10 + 1e-8 * abs(y[i])
+            tol = 1e-9 + 1e-7 * abs(y[i])
         elif i == 14:
-            tol = 1e-10
+            tol = 1e-9
             # the end stops are a kink on the scale of one step's travel: a step that would
             # leave a stop it is pressed into ends on the stop's face first, or Newton cycles
             if y[i] > stroke and y[i] + di < stroke:
@@ -480,7 +485,7 @@ def _limited_update(prm, y, dx, d, rat, scale):
             elif y[i] < 0.0 and y[i] + di > 0.0:
                 di = -y[i]
         else:
-            tol = 1e-7
+            tol = 1e-6
             # friction is a steep tanh near v = 0, on which plain Newton overshoots and
             # cycles: a step that would reverse the speed stops at v = 0 first, where the
             # Jacobian sees the whole slope

@@ -9,8 +9,9 @@ Prints:
 - the same equations integrated by ``scipy.integrate.solve_ivp`` (BDF, rtol 1e-6, the
   valve spools and pump flow given as the same inputs) and the ratio of the two;
 - the error of both against a tight reference (the kernel with 32 sub-steps per sample,
-  a 15.6 µs step): the largest position difference over the cycle and the difference in
-  the extension's full-stroke time;
+  a 15.6 µs step): the largest position difference during the extension and the
+  difference in its full-stroke time; and the kernel with 2, 4, 8 sub-steps, to compare
+  the two at equal accuracy;
 - the wall time of N independent circuits × 20 s (default 1500; different supply
   pressures and loads), on one core.
 
@@ -109,6 +110,16 @@ def run_solve_ivp(inputs: dict):
     return wall, sol
 
 
+def extension_error(t, x, t_ref, x_ref, stroke):
+    """Largest position difference during the first extension, up to the reference's stop.
+
+    After the stop the schedules of two runs can differ by a sample (the step that waits
+    for the stop ends on a sample), which says nothing about the integrator."""
+    end = np.flatnonzero(x_ref >= stroke - 1e-3)[0]
+    n = min(end, len(x))
+    return float(np.max(np.abs(x[:n] - x_ref[:n])))
+
+
 def extension_time(t, x, stroke, start=2.0):
     end = np.flatnonzero(x >= stroke - 1e-3)
     return t[end[0]] - start if end.size else float("nan")
@@ -152,10 +163,10 @@ def main(argv=None):
           f"(min {min(walls):.3f}) -> {duration / cycle_wall:.0f}x real time")
     stroke = 0.9
     _, ref = run_cycle(substeps=32)
-    err_kernel = float(np.max(np.abs(r.true["x"] - ref.true["x"])))
+    err_kernel = extension_error(r.time, r.true["x"], ref.time, ref.true["x"], stroke)
     t_ref = extension_time(ref.time, ref.true["x"], stroke)
     dt_kernel = abs(extension_time(r.time, r.true["x"], stroke) - t_ref)
-    print(f"  kernel error vs reference (32 sub-steps): max |dx| {err_kernel * 1e3:.3f} mm, "
+    print(f"  kernel error vs reference (32 sub-steps): max |dx| while extending {err_kernel * 1e3:.3f} mm, "
           f"extension time {dt_kernel * 1e3:.2f} ms of {t_ref:.3f} s")
 
     # the kernel at the accuracy solve_ivp reaches: more sub-steps per sample
@@ -163,7 +174,7 @@ def main(argv=None):
     for sub in (2, 4, 8):
         run_cycle(substeps=sub)  # warm
         w, rf = run_cycle(substeps=sub)
-        fine[sub] = (w, float(np.max(np.abs(rf.true["x"] - ref.true["x"]))))
+        fine[sub] = (w, extension_error(rf.time, rf.true["x"], ref.time, ref.true["x"], stroke))
         print(f"  kernel with {sub} sub-steps: {w:.3f} s, max |dx| {fine[sub][1] * 1e3:.3f} mm")
 
     plant = Plant(load_preset("paper-dn20"), supply_pressure=SUPPLY)
@@ -172,7 +183,7 @@ def main(argv=None):
     ivp_wall, sol = run_solve_ivp(inputs)
     if sol.success:
         x_ivp = sol.y[14, 1:]
-        err_ivp = float(np.max(np.abs(x_ivp - ref.true["x"])))
+        err_ivp = extension_error(sol.t[1:], x_ivp, ref.time, ref.true["x"], stroke)
         dt_ivp = abs(extension_time(sol.t[1:], x_ivp, stroke) - t_ref)
         print(f"solve_ivp BDF rtol 1e-6: {ivp_wall:.2f} s ({sol.nfev} evaluations) -> kernel "
               f"{ivp_wall / cycle_wall:.0f}x faster")

@@ -233,3 +233,19 @@ def test_emulsion_is_stiff_above_10_mpa_and_soft_below(dn20):
         m, dm, rel = K._content(p, 1.0, 0.0, 1.0, e_liq, alpha, P_ATM)
         e_eff = m / dm  # content M = V/v, dM/dp = -V v'/v^2, so M/(dM/dp) = -v/v' = E
         assert e_eff == pytest.approx(expected, rel=5e-3)
+
+
+def test_random_conditions_run_through(dn10, dn20):
+    """Supply pressures, loads (pulling and pushing) and pipes drawn at random: every run
+    finishes, stays within the stops, and moves the way the loads allow."""
+    rng = np.random.default_rng(11)
+    n = 16
+    circuits = [dn10 if i % 2 else dn20 for i in range(n)]
+    supply = rng.uniform(5e6, 31.5e6, n)
+    loads = rng.uniform(-10e3, 40e3, n)
+    sched = [[Step(0, 0.5, external_force=f), Step(1, 3.0, external_force=f), Step(0, 1.0, external_force=f),
+              Step(-1, 3.0, external_force=f), Step(0, 1.0, external_force=f)] for f in loads]
+    for r in Plant(circuits, supply_pressure=supply).run(sched):
+        x = r.true["x"]
+        assert np.all(np.isfinite(x)) and x.min() > -1e-3 and x.max() < 0.9 + 1e-3
+        assert x.max() > 0.05  # every one of them extends

@@ -255,7 +255,7 @@ def bench_sweep(out: Path) -> list[Path]:
     for a, direction in zip(ax, ("extend", "retract")):
         for name in ("paper-dn10", "paper-dn20"):
             pipe = name.split("-")[-1].upper()
-            sub = table[(table.pipe == pipe) & (table.direction == direction)]
+            sub = table[(table["pipe"] == pipe) & (table["direction"] == direction)]
             a.plot(sub.p_in_mpa, sub.flow_lpm, "o", label=f"{pipe} simulated bench")
             c = load_preset(name)
             p_in = np.linspace(sub.p_in_mpa.min(), sub.p_in_mpa.max(), 50) * MPA

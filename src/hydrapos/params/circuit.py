@@ -121,7 +121,7 @@ class CheckValve(Restriction):
     Table 1 gives three diameters. hydrapos reads the 33 mm "valve spool" as the pilot
     (control) piston the C1 pressure acts on and the 13 mm "control piston" as the poppet
     seat the locked pressure acts on; the other reading (pilot area 0.16 of the seat) could
-    not open the valve in the paper's own retraction. See docs/theory.md.
+    not open the valve in the paper's own retraction. See docs/simulator.md.
     """
 
     pilot_piston_diameter: float = quantity("mm", "pilot piston pushed by the C1 pressure", gt=0, source="Table 1 (d_f)", default=0.033)

@@ -510,7 +510,7 @@ def _scaled_norm(r, scale):
 
 
 @njit(cache=True, error_model="numpy")
-def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, stats, lu_dt, scale):
+def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, stats, lu_dt, scale, full):
     """One backward-Euler step of length dt ending at t1; y is updated in place.
 
     Modified Newton with a backtracking line search: the LU factors of the Jacobian
@@ -518,7 +518,9 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
     across steps while they converge fast and refreshed when the iteration slows; a step
     that does not reduce the residual (scaled by the Jacobian's diagonal) is halved, which
     keeps Newton from cycling on a valve that cracks open. The first guess is the last
-    step's rate ``slope`` extrapolated. ``w1`` (12, 16) and ``w2`` (16, 16) are work space.
+    step's rate ``slope`` extrapolated. With ``full`` the factors are made anew at every
+    iteration (Newton's method proper, for retries). ``w1`` (12, 16) and ``w2`` (16, 16) are
+    work space.
     Returns 0, or 1 + the index of the state that kept Newton from converging.
     """
     yn, m_old, r, dx, f, vr, vh, ew = w1[0], w1[1], w1[2], w1[3], w1[4], w1[5], w1[6], w1[7]
@@ -604,7 +606,7 @@ def _step(prm, y, dt, t1, s1, s2, f_ext, flows, w1, w2, lu, perm, cols, slope, s
         stepped_back = lam < 1.0
         # stale factors converge linearly: refresh them whenever the error shrinks slowly
         # or the full step was refused (so near a switching event this is Newton proper)
-        if lam < 1.0 or worst_ratio > 0.2 * last:
+        if full or lam < 1.0 or worst_ratio > 0.2 * last:
             lu_dt[0] = 0.0
         last = worst_ratio * lam
     for i in range(N_STATE):  # leave the state as it was, for a retry with shorter steps
@@ -691,17 +693,18 @@ def run(prm_all, state, slope, lu_all, perm_all, lu_dt_all, scale_all, spool, ri
                         else:
                             spool[i, j] = max(0.0, spool[i, j] - dt / prm[P_T_CLOSE])
                     code = _step(prm, y, dt, t1, spool[i, 0], spool[i, 1], f_ext, flows,
-                                 w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
-                    if code != 0:  # retry without the predictor (its slope is now 0) ...
+                                 w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale, False)
+                    if code != 0:  # retry as Newton's method proper, without the predictor ...
                         code = _step(prm, y, dt, t1, spool[i, 0], spool[i, 1], f_ext, flows,
-                                     w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
+                                     w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale, True)
                     if code != 0:  # ... then as four quarter steps before giving up
                         t0 = clock[i]
                         for q in range(4):
                             code = _step(prm, y, 0.25 * dt, t0 + 0.25 * dt * (q + 1), spool[i, 0], spool[i, 1],
-                                         f_ext, flows, w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale)
+                                         f_ext, flows, w1, w2, lu, perm, cols, slope[i], stats[i], lu_dt, scale, True)
                             if code != 0:
                                 break
+                        lu_dt[0] = 0.0
                     clock[i] = t1
                     if code != 0:
                         err[i, 0] = 2

@@ -48,7 +48,10 @@ def test_readme_starts_with_the_two_commands():
 
 def test_readme_commands_run(capsys, tmp_path, monkeypatch):
     """Every `hydrapos ...` line of the README's command block runs and exits 0."""
+    import shutil
+
     monkeypatch.chdir(tmp_path)
+    shutil.copytree(ROOT / "examples", tmp_path / "examples")
     main(["params", "show", "paper-dn20"])
     (tmp_path / "my-circuit.toml").write_text(capsys.readouterr().out)
     text = (ROOT / "README.md").read_text()

@@ -28,6 +28,19 @@ def _figure():
     return plt
 
 
+def _finish(fig, axes, title: str, path: Path, legend_size: int = 8) -> Path:
+    """Grid and legend on every axis, the title, and the figure saved as PNG and closed."""
+    plt = _figure()
+    for a in np.ravel(axes):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=legend_size)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _progress(iterable, desc: str, total: int | None = None):
     from tqdm import tqdm
 
@@ -77,14 +90,7 @@ def paper_fig6(out: Path) -> list[Path]:
         ax[2].plot(t, r.true[key] / 1e6, lw=0.9, label=label)
     ax[2].set_ylabel("(c) pressure [MPa]")
     ax[2].set_xlabel("time [s]")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7)
-    fig.suptitle("paper-fig6: 31.5 MPa, 400 L/min, no load (DN20 preset)")
-    fig.tight_layout()
-    png = out / "fig6.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = _finish(fig, ax, "paper-fig6: 31.5 MPa, 400 L/min, no load (DN20 preset)", out / "fig6.png", 7)
     return [data, png]
 
 
@@ -117,7 +123,11 @@ def ramp_runs(circuits: list[Circuit]) -> list[SimResult]:
     return plant.run([Step(1, RAMP_TIME)], metadata={"experiment": "flow ramp"})
 
 
+SMOOTH_S = 0.2  # s: the figures show running means, as a slow sensor would
+
+
 def _drop_table(r: SimResult):
+    """Flows and component drops at every sample (true signals, not smoothed)."""
     import pandas as pd
 
     cols = {"time_s": r.time, "supply_flow_lpm": r.true["q_pump"] * 60000,
@@ -125,6 +135,14 @@ def _drop_table(r: SimResult):
     for label, (a, b) in DROPS_EXTEND.items():
         cols[f"dp {label} [MPa]"] = (r.true[a] - r.true[b]) / 1e6
     return pd.DataFrame(cols)
+
+
+def _smooth(values, rate: float = 2000.0):
+    """Running mean over SMOOTH_S: at low flow the piston stick-slips (Stribeck friction
+    against the hoses' compliance) and the figures show the mean relation."""
+    from hydrapos.sim.sensors import moving_average
+
+    return moving_average(np.asarray(values, dtype=float), int(SMOOTH_S * rate))
 
 
 def paper_fig7(out: Path) -> list[Path]:
@@ -138,19 +156,13 @@ def paper_fig7(out: Path) -> list[Path]:
         path = out / f"fig7-{c.name}.parquet"
         table.to_parquet(path, index=False)
         paths.append(path)
-        q = table["cylinder_flow_lpm"]
+        q = _smooth(table["cylinder_flow_lpm"])
         for label in DROPS_EXTEND:
-            a.plot(q, np.sqrt(np.maximum(table[f"dp {label} [MPa]"], 0.0)), lw=1.0, label=label)
+            a.plot(q, np.sqrt(np.maximum(_smooth(table[f"dp {label} [MPa]"]), 0.0)), lw=1.0, label=label)
         a.set_title(c.name)
-        a.set_xlabel("flow into the cylinder [L/min]")
+        a.set_xlabel(f"flow into the cylinder [L/min], {SMOOTH_S:g} s means")
         a.set_ylabel("sqrt(pressure drop) [sqrt(MPa)]")
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7)
-    fig.suptitle("paper-fig7: supply flow ramped 0 -> 500 L/min in 25 s, extending")
-    fig.tight_layout()
-    png = out / "fig7.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = _finish(fig, ax, "paper-fig7: supply flow ramped 0 -> 500 L/min in 25 s, extending", out / "fig7.png", 7)
     return paths + [png]
 
 
@@ -170,24 +182,18 @@ def paper_fig8(out: Path) -> list[Path]:
         t = _drop_table(r)
         t.insert(0, "pipe", c.name)
         frames.append(t)
-        q = t["cylinder_flow_lpm"]
-        ax[0].plot(q, np.sqrt(np.maximum(t["dp inlet pipeline (pipe C2) [MPa]"], 0)), label=c.name)
-        ax[1].plot(t["cylinder_flow_lpm"] * base.cylinder.area_rod / base.cylinder.area_rodless,
-                   np.sqrt(np.maximum(t["dp outlet pipeline (pipe C1) [MPa]"], 0)), label=c.name)
-    ax[0].set_xlabel("flow into the cylinder [L/min]")
+        q = _smooth(t["cylinder_flow_lpm"])
+        ax[0].plot(q, np.sqrt(np.maximum(_smooth(t["dp inlet pipeline (pipe C2) [MPa]"]), 0)), label=c.name)
+        ax[1].plot(q * base.cylinder.area_rod / base.cylinder.area_rodless,
+                   np.sqrt(np.maximum(_smooth(t["dp outlet pipeline (pipe C1) [MPa]"]), 0)), label=c.name)
+    ax[0].set_xlabel(f"flow into the cylinder [L/min], {SMOOTH_S:g} s means")
     ax[0].set_ylabel("sqrt(inlet pipeline drop) [sqrt(MPa)]")
     ax[1].set_xlabel("flow out of the cylinder [L/min]")
     ax[1].set_ylabel("sqrt(outlet pipeline drop) [sqrt(MPa)]")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.suptitle("paper-fig8: connecting pipelines DN10 to DN40, supply flow ramped 0 -> 500 L/min")
-    fig.tight_layout()
     data = out / "fig8.parquet"
     pd.concat(frames).to_parquet(data, index=False)
-    png = out / "fig8.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = _finish(fig, ax, "paper-fig8: connecting pipelines DN10 to DN40, supply flow ramped 0 -> 500 L/min",
+                  out / "fig8.png")
     return [data, png]
 
 
@@ -264,13 +270,7 @@ def bench_sweep(out: Path) -> list[Path]:
         a.set_title(direction)
         a.set_xlabel("p_in [MPa]")
         a.set_ylabel("flow [L/min]")
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.suptitle("bench-sweep: steady operating points from full strokes (Eq. 31)")
-    fig.tight_layout()
-    png = out / "bench-sweep.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = _finish(fig, ax, "bench-sweep: steady operating points from full strokes (Eq. 31)", out / "bench-sweep.png")
     return [csv, png] + paths
 
 

@@ -106,7 +106,8 @@ def pack(circuit: Circuit, settings: SolverSettings, *, supply_pressure: float |
 
 
 def initial_state(circuit: Circuit, x0: float, supply_pressure: float) -> np.ndarray:
-    """At rest: the supply precharged to the relief setting, the rest at tank pressure."""
+    """At rest: the supply precharged to ``supply_pressure`` (0 for a cold start), the rest
+    at tank pressure."""
     y = np.zeros(L.N_STATE)
     y[L.S_P0] = y[L.S_PIN] = supply_pressure
     y[L.S_X] = x0

@@ -82,6 +82,9 @@ class Plant:
         Initial piston position [m].
     pump_flow, pump_ramp_time : float, optional
         Pump flow [m³/s] instead of the nominal, and a linear ramp from 0 over that time [s].
+    precharged : bool, optional
+        Start with the supply at the relief setting (the pump running, the valve centred);
+        default True, except with a pump ramp, which starts from rest at 0 MPa.
     settings, sensors : SolverSettings, SensorSettings
         Numerics and sensor models.
     seed : int, optional
@@ -89,8 +92,9 @@ class Plant:
     """
 
     def __init__(self, circuits: Circuit | Sequence[Circuit], *, n: int | None = None, supply_pressure=None,
-                 x0=0.0, pump_flow=None, pump_ramp_time: float = 0.0, settings: SolverSettings | None = None,
-                 sensors: SensorSettings | None = None, seed: int | None = None):
+                 x0=0.0, pump_flow=None, pump_ramp_time: float = 0.0, precharged: bool | None = None,
+                 settings: SolverSettings | None = None, sensors: SensorSettings | None = None,
+                 seed: int | None = None):
         if isinstance(circuits, Circuit):
             circuits = [circuits] * (n or 1)
         self.circuits = list(circuits)
@@ -113,7 +117,9 @@ class Plant:
             for c, p, q in zip(self.circuits, supply, flows)
         ])
         self.supply_pressure = supply
-        self.state = np.stack([initial_state(c, x, p) for c, x, p in zip(self.circuits, x0, supply)])
+        if precharged is None:
+            precharged = pump_ramp_time <= 0.0
+        self.state = np.stack([initial_state(c, x, p if precharged else 0.0) for c, x, p in zip(self.circuits, x0, supply)])
         self.slope = np.zeros_like(self.state)
         self.lu = np.zeros((count, L.N_STATE, L.N_STATE))
         self.perm = np.zeros((count, L.N_STATE), dtype=np.int64)

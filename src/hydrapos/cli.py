@@ -209,8 +209,47 @@ def experiment(name, out_dir, list_only):
         click.echo(f"  ... and {len(paths) - 8} more")
 
 
+@cli.group()
+def calibrate():
+    """Fit the flow model to measurements."""
+
+
+@calibrate.command("points")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")
+@circuit_options
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Write the table (CSV) and a figure into this folder.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object per input row instead of the table.")
+def calibrate_points_cmd(file, output, preset, params_file, report_dir, as_json):
+    """Fit each pipe layout and direction of an operating-point table (shared/DATA.md section 2);
+    the cylinder's areas come from the preset or parameter file."""
+    from hydrapos.calibration.points import calibrate_points, format_table, write_report
+    from hydrapos.io import read_points
+
+    fit = calibrate_points(read_points(file), pick_circuit(preset, params_file))
+    if output:
+        fit.calibration.save(output)
+    if report_dir:
+        write_report(fit, report_dir)
+    if as_json:
+        keys = ("pipe", "direction", "p_in_mpa", "p_out_mpa", "flow_lpm", "fitted_lpm", "error_pct", "loo_error_pct")
+        click.echo(json.dumps([{k: r[k] for k in keys} for r in fit.rows], indent=2))
+    else:
+        click.echo(format_table(fit))
+        if output:
+            click.echo(f"calibration written to {output}")
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    click.echo(f"hydrapos: warning: {message}", err=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning every user error into one line and an exit code."""
+    import warnings
+
+    warnings.showwarning = _one_line_warning
     try:
         cli.main(args=argv, prog_name="hydrapos", standalone_mode=False)
     except click.exceptions.Exit as e:

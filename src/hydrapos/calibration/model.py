@@ -1,0 +1,138 @@
+"""The calibrated flow model of one direction of one pipe layout, and its TOML file.
+
+The form is the paper's Eq. (15) for extension and the corrected Eq. (27) for retraction,
+
+    Q = k · max(A_in·p_in − A_out·p_out − F, 0)^n,
+
+with A_in, A_out the filling and emptying areas, F the effective opposing force (friction
+and the cracking pressures times their areas, plus an external load that pushes against the
+motion), k the combined flow coefficient (Eqs. 17, 29) and n = 1/2 for fixed orifices. The
+``power`` form frees n: turbulent pipe friction makes a pipe's drop grow like Q^1.75 rather
+than Q², so a circuit with long hoses sits a little above n = 1/2.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from hydrapos.errors import HydraposError
+
+
+class CalibrationError(HydraposError, ValueError):
+    """A calibration cannot be made or read: the message says which and why."""
+
+
+@dataclass(frozen=True)
+class FlowModel:
+    """Q = k·max(A_in·p_in − A_out·p_out − F, 0)^n for one pipe layout and direction (SI)."""
+
+    pipe: str
+    direction: str
+    form: str
+    area_in: float  # m²
+    area_out: float  # m²
+    k: float  # m³/s per N^n
+    force: float  # N
+    exponent: float = 0.5
+    k_sigma: float = 0.0
+    force_sigma: float = 0.0
+    exponent_sigma: float = 0.0
+    n_points: int = 0
+    rms_error_pct: float = float("nan")
+    loo_rms_error_pct: float = float("nan")
+
+    @property
+    def extending(self) -> bool:
+        return self.direction == "extend"
+
+    def driving_force(self, p_in, p_out, load=0.0):
+        """A_in·p_in − A_out·p_out − F − (±load) [N]; the load counts against extension."""
+        sign = 1.0 if self.extending else -1.0
+        return self.area_in * np.asarray(p_in) - self.area_out * np.asarray(p_out) - self.force - sign * np.asarray(load)
+
+    def flow(self, p_in, p_out, load=0.0):
+        """Flow into the filling chamber [m³/s]; 0 where the pressures cannot move it."""
+        return self.k * np.maximum(self.driving_force(p_in, p_out, load), 0.0) ** self.exponent
+
+    def speed(self, p_in, p_out, load=0.0):
+        """Piston speed [m/s], + extending."""
+        return (1.0 if self.extending else -1.0) * self.flow(p_in, p_out, load) / self.area_in
+
+
+@dataclass
+class Calibration:
+    """Flow models by (pipe, direction), with where they came from."""
+
+    models: dict[tuple[str, str], FlowModel]
+    source: str = ""
+    created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+
+    def model(self, pipe: str | None, direction: str) -> FlowModel:
+        pipes = sorted({p for p, _ in self.models})
+        if pipe is None:
+            if len(pipes) != 1:
+                raise CalibrationError(f"the calibration holds pipe layouts {', '.join(pipes)}: choose one")
+            pipe = pipes[0]
+        try:
+            return self.models[(pipe, direction)]
+        except KeyError:
+            raise CalibrationError(f"the calibration has no {direction} model for pipe {pipe!r} "
+                                   f"(has: {', '.join(f'{p} {d}' for p, d in sorted(self.models))})") from None
+
+    def save(self, path: str | Path) -> None:
+        rows = []
+        for m in self.models.values():
+            d = asdict(m)
+            rows.append({
+                "pipe": d["pipe"], "direction": d["direction"], "form": d["form"],
+                "k_si": d["k"], "k_sigma_si": d["k_sigma"],
+                "force_kn": d["force"] / 1e3, "force_sigma_kn": d["force_sigma"] / 1e3,
+                "exponent": d["exponent"], "exponent_sigma": d["exponent_sigma"],
+                "area_in_m2": d["area_in"], "area_out_m2": d["area_out"], "n_points": d["n_points"],
+                "rms_error_pct": d["rms_error_pct"], "loo_rms_error_pct": d["loo_rms_error_pct"],
+            })
+        doc = {
+            "calibration": {"source": self.source, "created": self.created,
+                            "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"},
+            "model": rows,
+        }
+        Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Calibration":
+        path = Path(path)
+        try:
+            doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as e:
+            raise CalibrationError(f"{path}: cannot read calibration ({e.strerror})") from None
+        except tomllib.TOMLDecodeError as e:
+            raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+        models = {}
+        for i, row in enumerate(doc.get("model", []), start=1):
+            try:
+                m = FlowModel(
+                    pipe=str(row["pipe"]), direction=str(row["direction"]), form=str(row["form"]),
+                    area_in=float(row["area_in_m2"]), area_out=float(row["area_out_m2"]), k=float(row["k_si"]),
+                    force=float(row["force_kn"]) * 1e3, exponent=float(row["exponent"]),
+                    k_sigma=float(row.get("k_sigma_si", 0.0)), force_sigma=float(row.get("force_sigma_kn", 0.0)) * 1e3,
+                    exponent_sigma=float(row.get("exponent_sigma", 0.0)), n_points=int(row.get("n_points", 0)),
+                    rms_error_pct=float(row.get("rms_error_pct", "nan")),
+                    loo_rms_error_pct=float(row.get("loo_rms_error_pct", "nan")),
+                )
+            except KeyError as e:
+                raise CalibrationError(f"{path}: model[{i}]: missing field {e.args[0]!r}") from None
+            except (TypeError, ValueError) as e:
+                raise CalibrationError(f"{path}: model[{i}]: {e}") from None
+            if m.direction not in ("extend", "retract") or not (m.k > 0 and m.area_in > 0 and 0 < m.exponent < 2):
+                raise CalibrationError(f"{path}: model[{i}]: direction, k, areas or exponent out of range")
+            models[(m.pipe, m.direction)] = m
+        if not models:
+            raise CalibrationError(f"{path}: no [[model]] in the calibration")
+        meta = doc.get("calibration", {})
+        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")))

@@ -230,9 +230,11 @@ def steady_points(r: SimResult, circuit: Circuit, pipe: str, window=(0.2, 0.8)) 
     return rows
 
 
-def bench_sweep_runs(seed: int = 33) -> list[tuple[str, float, Circuit, SimResult]]:
+def bench_sweep_runs(seed: int = 33, presets=("paper-dn10", "paper-dn20"),
+                     pressures_mpa=None) -> list[tuple[str, float, Circuit, SimResult]]:
     """Full-stroke extend and retract at 5 ... 30 MPa, DN10 and DN20 (section 3.3)."""
-    jobs = [(name, p) for name in ("paper-dn10", "paper-dn20") for p in SWEEP_PRESSURES_MPA]
+    pressures_mpa = SWEEP_PRESSURES_MPA if pressures_mpa is None else pressures_mpa
+    jobs = [(name, p) for name in presets for p in pressures_mpa]
     runs = []
     for i, (name, p) in enumerate(_progress(jobs, "bench-sweep")):
         c = load_preset(name)

@@ -1,0 +1,162 @@
+"""The stroke estimator: pressures in, stroke with its uncertainty out, for N cylinders.
+
+``StrokeEstimator.update(time, valve_cmd, p_in, p_out)`` takes a chunk of samples (shape
+(M,) for one cylinder or (M, N) for N), carries its state to the next chunk, and returns the
+estimate at every sample; :meth:`StrokeEstimator.run_log` does a whole log in one chunk.
+
+What it does at each sample (``estimation/kernel.py``):
+
+- flow from the calibrated model of the commanded direction (Eqs. 15 and 27);
+- stroke by integrating flow over area (Eq. 18), clamped to [0, stroke];
+- uncertainty ±σ growing by ``sigma_rel`` × |Δx| (a flow model's error is mostly bias, so
+  it accumulates linearly), and at 100 % of |Δx| through a dropout;
+- a stop detector: in hold the inlet pressure shows the supply pressure; while the piston
+  moves the supply line (and the pump's relief characteristic) drop it; when that drop
+  vanishes for ``stop_hold`` during a move, the piston has reached a stop. If the estimate is
+  within 4σ (or 5 % of the stroke) of that stop, it re-zeros there and σ shrinks to
+  ``stop_sigma``; otherwise the cylinder stalled and it is flagged, not moved;
+- faults: a NaN or out-of-range pressure is flagged per sample; the last good flow is held
+  and the uncertainty grows; no sample is dropped, reordered or invented.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hydrapos.calibration.model import Calibration, FlowModel
+from hydrapos.errors import HydraposError
+from hydrapos.estimation import kernel as EK
+
+#: flag name -> bit, as written to ``flags`` per sample
+FLAGS = {
+    "bad_sample": EK.BAD_SAMPLE,
+    "stop_detected": EK.STOP_DETECTED,
+    "at_stop": EK.AT_A_STOP,
+    "stalled": EK.STALLED,
+    "no_hold_reference": EK.NO_HOLD_REFERENCE,
+}
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Tuning of the estimator; every default with its reason.
+
+    - ``sigma_rel`` 0.01: the flow model's relative error, 1 σ (replace with the calibration's
+      leave-one-out error);
+    - ``p_max`` 40 MPa: the pressure sensors' range (Table 2);
+    - ``tau_fast`` 20 ms, ``tau_slow`` 50 ms: filters of the inlet pressure for the stop detector,
+      σ of 0.1 MPa noise at 2 kHz falls to about 0.01 MPa;
+    - ``stop_fraction`` 0.3: a stop is a supply drop below 30 % of its level during the move;
+    - ``stop_min_drop`` 0.05 MPa: below this supply drop the signature is too weak to see;
+    - ``stop_min_time`` 0.3 s: the valve's opening transient and the lines' ringing after it
+      (water hammer, ~60 ms period on the presets) are ignored;
+    - ``stop_hold`` 50 ms: longer than a half period of that ringing;
+    - ``stop_sigma`` 1 mm: how well a stop fixes the position;
+    - ``delay_on`` 35 ms, ``delay_off`` 40 ms: from a command to the flow starting and ending,
+      the valve's dead time plus half its travel (the presets' 20 + 30/2 and 20 + 40/2 ms;
+      identify them from data for a real valve).
+    """
+
+    sigma_rel: float = 0.01
+    p_max: float = 40e6
+    tau_fast: float = 0.02
+    tau_slow: float = 0.05
+    stop_fraction: float = 0.3
+    stop_min_drop: float = 0.05e6
+    stop_min_time: float = 0.3
+    stop_sigma: float = 1e-3
+    stop_hold: float = 0.05
+    delay_on: float = 0.035
+    delay_off: float = 0.040
+
+
+class StrokeEstimator:
+    """Streaming stroke estimator for N cylinders (arrays of shape (N,)).
+
+    Parameters
+    ----------
+    extend, retract : FlowModel or sequence of FlowModel
+        Each cylinder's calibrated models (one for all, or one per cylinder).
+    stroke : float or array
+        Stroke [m].
+    n : int
+        Number of cylinders (when single models are given).
+    x0, sigma0 : float or array
+        Initial position [m] and its uncertainty [m].
+    settings : EstimatorSettings
+    """
+
+    def __init__(self, extend, retract, stroke, *, n: int = 1, x0=0.0, sigma0=0.0,
+                 settings: EstimatorSettings | None = None):
+        ext = [extend] * n if isinstance(extend, FlowModel) else list(extend)
+        ret = [retract] * n if isinstance(retract, FlowModel) else list(retract)
+        if len(ext) != len(ret):
+            raise HydraposError("as many extend as retract models are needed")
+        self.n = len(ext)
+        self.settings = st = settings or EstimatorSettings()
+        stroke = np.broadcast_to(stroke, (self.n,)).astype(float)
+        self.prm = np.zeros((self.n, EK.N_PARAM))
+        for j, (e, r) in enumerate(zip(ext, ret)):
+            if e.direction != "extend" or r.direction != "retract":
+                raise HydraposError("models must be given as (extend, retract)")
+            self.prm[j, [EK.K_E, EK.F_E, EK.N_E, EK.AIN_E, EK.AOUT_E]] = e.k, e.force, e.exponent, e.area_in, e.area_out
+            self.prm[j, [EK.K_R, EK.F_R, EK.N_R, EK.AIN_R, EK.AOUT_R]] = r.k, r.force, r.exponent, r.area_in, r.area_out
+        self.prm[:, EK.STROKE] = stroke
+        self.prm[:, EK.SIG_REL] = st.sigma_rel
+        self.prm[:, EK.P_MAX] = st.p_max
+        self.prm[:, EK.TAU_F] = st.tau_fast
+        self.prm[:, EK.TAU_D] = st.tau_slow
+        self.prm[:, EK.STOP_FRAC] = st.stop_fraction
+        self.prm[:, EK.STOP_MIN_DROP] = st.stop_min_drop
+        self.prm[:, EK.STOP_MIN_TIME] = st.stop_min_time
+        self.prm[:, EK.STOP_SIGMA] = st.stop_sigma
+        self.prm[:, EK.STOP_HOLD] = st.stop_hold
+        self.prm[:, EK.DELAY_ON] = st.delay_on
+        self.prm[:, EK.DELAY_OFF] = st.delay_off
+        self.state = np.zeros((self.n, EK.N_STATE))
+        self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
+        self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
+        self.samples_seen = 0
+
+    @classmethod
+    def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None, **kw):
+        ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+        sigma = max(ext.loo_rms_error_pct, ret.loo_rms_error_pct) / 100.0
+        if np.isfinite(sigma) and "settings" not in kw:
+            kw["settings"] = EstimatorSettings(sigma_rel=max(sigma, 1e-3))
+        return cls(ext, ret, stroke, **kw)
+
+    def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
+        """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N).
+
+        Returns ``x`` [m], ``sigma`` [m], ``flow`` [m³/s] and ``flags`` (bits of :data:`FLAGS`),
+        each shaped like ``p_in``. Non-increasing time is an error naming the sample.
+        """
+        time = np.asarray(time, dtype=float)
+        one = np.ndim(p_in) == 1
+        cmd = np.asarray(valve_cmd, dtype=float).reshape(len(time), -1)
+        pin = np.asarray(p_in, dtype=float).reshape(len(time), -1)
+        pout = np.asarray(p_out, dtype=float).reshape(len(time), -1)
+        if pin.shape[1] != self.n or cmd.shape[1] != self.n:
+            raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[1]}")
+        out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow")}
+        flags = np.zeros(pin.shape, dtype=np.int64)
+        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], flags)
+        if bad >= 0:
+            raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not follow "
+                                f"{self.state[0, EK.T_LAST]:g} s; time must strictly increase")
+        self.samples_seen += len(time)
+        out["flags"] = flags
+        if one:
+            out = {k: v[:, 0] for k, v in out.items()}
+        return out
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.state[:, EK.X].copy()
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return self.state[:, EK.SIG].copy()

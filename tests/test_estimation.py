@@ -1,0 +1,121 @@
+"""The stroke estimator against the simulator's true stroke, faults, streaming, errors."""
+
+import numpy as np
+import pytest
+
+from hydrapos.calibration.model import FlowModel
+from hydrapos.calibration.points import calibrate_points
+from hydrapos.errors import HydraposError
+from hydrapos.estimation import FLAGS, StrokeEstimator
+from hydrapos.experiments.paper import bench_sweep_runs, steady_points
+from hydrapos.io.tables import Points
+from hydrapos.sim.plant import Plant, Step
+
+
+@pytest.fixture(scope="module")
+def calibration(dn20):
+    """Calibrated on full strokes at four pressures (seeds 33...), evaluated below on
+    other seeds, other pressures and partial strokes."""
+    rows = []
+    for name, p, c, r in bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0)):
+        rows += steady_points(r, c, "DN20")
+    pts = Points("sim", np.array([r["pipe"] for r in rows]), np.array([r["direction"] for r in rows]),
+                 np.array([r["p_in_mpa"] for r in rows]) * 1e6, np.array([r["p_out_mpa"] for r in rows]) * 1e6,
+                 np.array([r["flow_lpm"] for r in rows]) / 60000, np.zeros(len(rows)))
+    return calibrate_points(pts, dn20).calibration
+
+
+SCHEDULE = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
+            Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
+
+
+@pytest.mark.parametrize("supply_mpa, bound_mm", [(8.0, 12.0), (17.0, 18.0), (27.0, 24.0)])
+def test_stroke_follows_the_true_stroke_and_stops_re_zero_it(dn20, calibration, supply_mpa, bound_mm):
+    """Partial and full strokes at pressures the calibration did not see, other seeds.
+
+    Measured errors: 5-10 mm at 5-8 MPa, 15-21 mm at 20-31.5 MPa, almost all from the valve's
+    start and stop transients (the steady flow model is within 0.2 %); the bounds hold that
+    level so that a regression shows. Issue 4's targets (9 mm above 10 MPa) are not met yet."""
+    r = Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=77).run(SCHEDULE)[0]
+    est = StrokeEstimator.from_calibration(calibration, dn20.cylinder.stroke, pipe="DN20")
+    o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+    err = np.abs(o["x"] - r.true["x"])
+    assert err.max() < bound_mm * 1e-3
+    detected = np.flatnonzero(o["flags"] & FLAGS["stop_detected"])
+    assert len(detected) == 2  # both full strokes end on a detected stop ...
+    assert abs(r.true["x"][detected[0]] - 0.9) < 1e-3 and abs(r.true["x"][detected[1]]) < 1e-3
+    assert o["sigma"][detected[0]] == pytest.approx(1e-3)  # ... which re-zeros the uncertainty
+
+
+def test_streaming_in_chunks_equals_one_batch(dn20, calibration):
+    r = Plant(dn20, supply_pressure=15e6, seed=3).run(SCHEDULE[:6])[0]
+    args = (r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+    whole = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20").update(*args)
+    est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20")
+    parts = [est.update(*(a[k:k + 777] for a in args)) for k in range(0, len(r.time), 777)]
+    for key in ("x", "sigma", "flow", "flags"):
+        np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), whole[key])
+
+
+def test_many_cylinders_at_once(dn20, calibration):
+    runs = Plant(dn20, n=3, supply_pressure=[10e6, 20e6, 30e6], seed=4).run(SCHEDULE[:4])
+    m = min(len(r) for r in runs)
+    stack = lambda key: np.stack([r.measured[key][:m] for r in runs], axis=1)
+    cmd = np.stack([r.valve_cmd[:m] for r in runs], axis=1)
+    est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", n=3)
+    o = est.update(runs[0].time[:m], cmd, stack("p_in"), stack("p_out"))
+    assert o["x"].shape == (m, 3)
+    for j, r in enumerate(runs):
+        single = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20").update(
+            r.time[:m], r.valve_cmd[:m], r.measured["p_in"][:m], r.measured["p_out"][:m])
+        np.testing.assert_array_equal(o["x"][:, j], single["x"])
+
+
+def _model(direction):
+    a2, a1 = 0.025447, 0.014137
+    areas = (a2, a1) if direction == "extend" else (a1, a2)
+    return FlowModel("X", direction, "orifice", *areas, k=5e-6, force=10e3)
+
+
+def test_flow_integrates_to_stroke_by_hand():
+    """Eq. (18): constant pressures -> constant flow Q = k sqrt(A2 p_in - F); over 1 s the
+    stroke is Q/A2. k = 5e-6, A2 = 0.025447, p_in 20 MPa, F 10 kN: Q = 5e-6 * sqrt(508940 - 10000)
+    = 3.5318e-3 m3/s, 0.13879 m/s."""
+    from hydrapos.estimation.estimator import EstimatorSettings
+
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, settings=EstimatorSettings(delay_on=0.0))
+    t = np.arange(1, 2001) * 0.0005
+    o = est.update(t, np.ones(2000), np.full(2000, 20e6), np.zeros(2000))
+    assert o["flow"][5] == pytest.approx(3.5318e-3, rel=1e-4)
+    assert o["x"][-1] == pytest.approx(0.13879 * (t[-1] - t[0]), rel=1e-3)
+    assert o["sigma"][-1] == pytest.approx(0.01 * o["x"][-1], rel=1e-6)  # sigma_rel x stroke travelled
+
+
+def test_faults_are_flagged_held_and_grow_the_uncertainty():
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9)
+    n = 4000
+    t = np.arange(1, n + 1) * 0.0005
+    p_in = np.full(n, 20e6)
+    p_in[2000:2100] = np.nan  # a 50 ms dropout
+    p_in[3000] = 55e6  # out of the sensor's range
+    o = est.update(t, np.ones(n), p_in, np.zeros(n))
+    bad = o["flags"] & FLAGS["bad_sample"] > 0
+    assert np.array_equal(np.flatnonzero(bad), np.r_[np.arange(2000, 2100), 3000])
+    assert len(o["x"]) == n and np.all(np.isfinite(o["x"]))  # nothing dropped, nothing NaN
+    assert o["flow"][2050] == o["flow"][1999]  # the last good flow is held
+    growth = np.diff(o["sigma"])
+    assert growth[2050] > 50 * growth[1500]  # 100 % instead of 1 %
+
+
+def test_time_must_increase():
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9)
+    est.update([0.0, 0.0005], [0, 0], [20e6, 20e6], [0, 0])
+    with pytest.raises(HydraposError, match=r"sample 3 \(counting from 0\): time 0.0005 s does not follow 0.001 s"):
+        est.update([0.001, 0.0005], [0, 0], [20e6, 20e6], [0, 0])
+
+
+def test_clamped_to_the_stroke():
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.85)
+    t = np.arange(1, 4001) * 0.0005
+    o = est.update(t, np.ones(4000), np.full(4000, 30e6), np.zeros(4000))
+    assert o["x"].max() == 0.9

@@ -119,3 +119,25 @@ def test_clamped_to_the_stroke():
     t = np.arange(1, 4001) * 0.0005
     o = est.update(t, np.ones(4000), np.full(4000, 30e6), np.zeros(4000))
     assert o["x"].max() == 0.9
+
+
+def test_identified_valve_delays_bring_the_error_within_1_percent_of_stroke(dn20, calibration, tmp_path):
+    """Delays identified on one sensor-equipped log (18 MPa) and applied to other pressures,
+    seeds and moves: the stroke error stays within 9 mm (1 % of stroke, issue 4's target at
+    10-31.5 MPa) at every sample; without them it is about 10-20 mm."""
+    from hydrapos.calibration.delays import identify_delays
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.io import read_log
+
+    train = Plant(dn20, supply_pressure=18e6, seed=9).run(SCHEDULE)[0]
+    path = train.to_parquet(tmp_path / "train.parquet")
+    tuned, rms = identify_delays([read_log(path)], calibration, 0.9, "DN20")
+    assert isinstance(tuned, Calibration) and all(0.03 < v < 0.25 for v in tuned.delays.values())
+    assert rms < 2e-3
+    for supply, seed in ((12e6, 21), (25e6, 22), (31.5e6, 23)):
+        r = Plant(dn20, supply_pressure=supply, seed=seed).run(
+            [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), Step(-1, 0.9), Step(0, 0.5),
+             Step(1, 12.0, True), Step(1, 0.3), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.3)])[0]
+        est = StrokeEstimator.from_calibration(tuned, 0.9, pipe="DN20")
+        o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+        assert np.abs(o["x"] - r.true["x"]).max() < 9e-3, supply

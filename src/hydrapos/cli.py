@@ -241,6 +241,107 @@ def calibrate_points_cmd(file, output, preset, params_file, report_dir, as_json)
             click.echo(f"calibration written to {output}")
 
 
+@calibrate.command("delays")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--calibration", "cal_file", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="The calibration whose flow models the estimator uses (TOML).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Write the calibration with the identified delays (may be the same file).")
+@click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
+@circuit_options
+def calibrate_delays(logs, cal_file, output, pipe, preset, params_file):
+    """Identify the valve's response (the delays from a command to the flow starting and
+    ending) from LOGS that have a displacement sensor (x_mm)."""
+    from hydrapos.calibration.delays import identify_delays
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.io import read_log
+
+    circuit = pick_circuit(preset, params_file)
+    cal, rms = identify_delays([read_log(p) for p in logs], Calibration.load(cal_file), circuit.cylinder.stroke, pipe)
+    cal.save(output)
+    d = {k: v * 1e3 for k, v in cal.delays.items()}
+    click.echo(f"valve delays from {len(logs)} log(s): extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
+               f"retract on {d['delay_on_retract']:.0f} / off {d['delay_off_retract']:.0f} ms; "
+               f"RMS stroke error over the moves {rms * 1e3:.2f} mm -> {output}")
+
+
+@cli.command()
+@click.argument("log", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--calibration", "cal_file", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Calibration file (TOML) from `hydrapos calibrate`.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Estimate to write: .parquet or .csv.")
+@click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
+@circuit_options
+@click.option("--cylinder", help="Which cylinder, when the log holds several.")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Draw estimate against sensor (PNG).")
+def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot):
+    """Estimate the stroke of a LOG (shared/DATA.md section 1) from its inlet and return
+    pressure: stroke, flow, uncertainty and fault flags per sample."""
+    import pandas as pd
+
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.estimation import FLAGS, StrokeEstimator
+    from hydrapos.io import read_log
+
+    if output.suffix not in (".parquet", ".csv"):
+        raise click.BadParameter(f"{output}: the estimate must end in .parquet or .csv", param_hint="-o")
+    data = read_log(log, cylinder=cylinder)
+    circuit = pick_circuit(preset, params_file)
+    est = StrokeEstimator.from_calibration(Calibration.load(cal_file), circuit.cylinder.stroke, pipe=pipe)
+    o = est.update(data.time, data.valve_cmd, data.channels["p_in"], data.channels["p_out"])
+    df = pd.DataFrame({"time_s": data.time, "valve_cmd": data.valve_cmd, "x_est_mm": o["x"] * 1e3,
+                       "sigma_mm": o["sigma"] * 1e3, "flow_est_lpm": o["flow"] * 60000, "flags": o["flags"]})
+    for name, bit in FLAGS.items():
+        df[f"flag_{name}"] = (o["flags"] & bit) > 0
+    if "x" in data.channels:
+        df["x_sensor_mm"] = data.channels["x"] * 1e3
+    if output.suffix == ".parquet":
+        df.to_parquet(output, index=False)
+    else:
+        df.to_csv(output, index=False, float_format="%.6g")
+    bad = int(df["flag_bad_sample"].sum())
+    click.echo(f"{log}: {len(df)} samples -> {output}; final stroke {o['x'][-1] * 1e3:.1f} +/- {o['sigma'][-1] * 1e3:.1f} mm, "
+               f"{int(df['flag_stop_detected'].sum())} stops detected, {bad} bad samples")
+    if "x" in data.channels:
+        err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
+        click.echo(f"  against the displacement sensor: max {np.nanmax(err):.1f} mm, "
+                   f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
+    if plot:
+        _plot_estimate(df, plot, str(log))
+
+
+def _plot_estimate(df, path, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    t = df["time_s"]
+    if "x_sensor_mm" in df:
+        ax[0].plot(t, df["x_sensor_mm"], color="0.6", lw=0.6, label="displacement sensor")
+    ax[0].plot(t, df["x_est_mm"], lw=1.2, label="estimate from pressure")
+    ax[0].fill_between(t, df["x_est_mm"] - 2 * df["sigma_mm"], df["x_est_mm"] + 2 * df["sigma_mm"], alpha=0.25,
+                       label="+/- 2 sigma")
+    stops = df["flag_stop_detected"]
+    ax[0].plot(t[stops], df["x_est_mm"][stops], "kv", label="stop detected")
+    ax[0].set_ylabel("stroke [mm]")
+    if "x_sensor_mm" in df:
+        ax[1].plot(t, df["x_est_mm"] - df["x_sensor_mm"], lw=0.8, label="estimate - sensor")
+    ax[1].plot(t, 2 * df["sigma_mm"], "k--", lw=0.8, label="2 sigma")
+    ax[1].plot(t, -2 * df["sigma_mm"], "k--", lw=0.8)
+    ax[1].set_ylabel("error [mm]")
+    ax[1].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):
     click.echo(f"hydrapos: warning: {message}", err=True)
 

@@ -72,6 +72,8 @@ class Calibration:
     models: dict[tuple[str, str], FlowModel]
     source: str = ""
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    #: the valve's response identified by ``calibration.delays``: EstimatorSettings field -> s
+    delays: dict[str, float] = field(default_factory=dict)
 
     def model(self, pipe: str | None, direction: str) -> FlowModel:
         pipes = sorted({p for p, _ in self.models})
@@ -97,11 +99,11 @@ class Calibration:
                 "area_in_m2": d["area_in"], "area_out_m2": d["area_out"], "n_points": d["n_points"],
                 "rms_error_pct": d["rms_error_pct"], "loo_rms_error_pct": d["loo_rms_error_pct"],
             })
-        doc = {
-            "calibration": {"source": self.source, "created": self.created,
-                            "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"},
-            "model": rows,
-        }
+        meta = {"source": self.source, "created": self.created,
+                "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"}
+        for name, value in self.delays.items():
+            meta[f"{name}_ms"] = value * 1e3
+        doc = {"calibration": meta, "model": rows}
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 
     @classmethod
@@ -135,4 +137,6 @@ class Calibration:
         if not models:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")
         meta = doc.get("calibration", {})
-        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")))
+        names = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
+        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in names if f"{n}_ms" in meta}
+        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays)

@@ -55,8 +55,10 @@ class EstimatorSettings:
     - ``stop_hold`` 50 ms: longer than a half period of that ringing;
     - ``stop_sigma`` 1 mm: how well a stop fixes the position;
     - ``delay_on`` 35 ms, ``delay_off`` 40 ms: from a command to the flow starting and ending,
-      the valve's dead time plus half its travel (the presets' 20 + 30/2 and 20 + 40/2 ms;
-      identify them from data for a real valve).
+      the valve's dead time plus half its travel (the presets' 20 + 30/2 and 20 + 40/2 ms);
+      ``delay_on_retract``, ``delay_off_retract`` the same for retraction (default: as
+      extension). Identify them from data (``calibration.delays``): the hoses and, retracting,
+      the check valve's pilot add to the valve's own times.
     """
 
     sigma_rel: float = 0.01
@@ -70,6 +72,8 @@ class EstimatorSettings:
     stop_hold: float = 0.05
     delay_on: float = 0.035
     delay_off: float = 0.040
+    delay_on_retract: float | None = None
+    delay_off_retract: float | None = None
 
 
 class StrokeEstimator:
@@ -113,8 +117,10 @@ class StrokeEstimator:
         self.prm[:, EK.STOP_MIN_TIME] = st.stop_min_time
         self.prm[:, EK.STOP_SIGMA] = st.stop_sigma
         self.prm[:, EK.STOP_HOLD] = st.stop_hold
-        self.prm[:, EK.DELAY_ON] = st.delay_on
-        self.prm[:, EK.DELAY_OFF] = st.delay_off
+        self.prm[:, EK.DELAY_ON_E] = st.delay_on
+        self.prm[:, EK.DELAY_OFF_E] = st.delay_off
+        self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
+        self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
@@ -122,11 +128,18 @@ class StrokeEstimator:
 
     @classmethod
     def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None, **kw):
+        """An estimator with a calibration's models; its leave-one-out error as ``sigma_rel`` and
+        its identified valve delays, where it has them."""
+        from dataclasses import replace
+
         ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+        settings = kw.pop("settings", None) or EstimatorSettings()
         sigma = max(ext.loo_rms_error_pct, ret.loo_rms_error_pct) / 100.0
-        if np.isfinite(sigma) and "settings" not in kw:
-            kw["settings"] = EstimatorSettings(sigma_rel=max(sigma, 1e-3))
-        return cls(ext, ret, stroke, **kw)
+        if np.isfinite(sigma):
+            settings = replace(settings, sigma_rel=max(sigma, 1e-3))
+        if calibration.delays:
+            settings = replace(settings, **calibration.delays)
+        return cls(ext, ret, stroke, settings=settings, **kw)
 
     def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
         """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N).

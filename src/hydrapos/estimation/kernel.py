@@ -14,8 +14,9 @@ from numba import njit
 
 # parameter columns
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
- STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON, DELAY_OFF) = range(22)
-N_PARAM = 22
+ STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
+ DELAY_OFF_R) = range(24)
+N_PARAM = 24
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE) = range(16)
@@ -50,7 +51,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
             dt = t - s[T_LAST] if s[HAVE_T] > 0.0 else 0.0
             s[T_LAST] = t
             s[HAVE_T] = 1.0
-            # the valve acts on a command after its response time: the flow starts delay_on
+            # the valve acts on a command after its response time (per direction): the flow starts delay_on
             # after an open command and ends delay_off after a close (or a reversal)
             raw = cmd[i, j]
             if raw != s[CMD_RAW]:
@@ -58,12 +59,14 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
                 s[T_CHANGE] = t
             c = s[CMD]
             if raw != c:
+                on = pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]
+                off = pr[DELAY_OFF_E] if c > 0.0 else pr[DELAY_OFF_R]
                 if c == 0.0:
-                    delay = pr[DELAY_ON]
+                    delay = on
                 elif raw == 0.0:
-                    delay = pr[DELAY_OFF]
+                    delay = off
                 else:
-                    delay = max(pr[DELAY_ON], pr[DELAY_OFF])
+                    delay = max(on, off)
                 if t - s[T_CHANGE] >= delay:
                     c = raw
             pi = p_in[i, j]

@@ -1,0 +1,81 @@
+"""The valve's response seen by the estimator, identified from logs with a displacement sensor.
+
+The flow model is steady; around each valve switching the real flow lags the command (dead
+time, spool travel, the hoses filling and the fluid column accelerating, and when
+retracting the check valve's pilot) and runs on after it. The estimator models both as
+delays from the command, per direction: before the flow starts (``delay_on``) and before it
+ends (``delay_off``). The error over a move — estimated minus measured stroke from its command
+to the next move, relative to where it began — depends only on its own direction's delays
+(the start delay shapes it during the move, the stop delay after), so one grid over
+(on, off) scores the extending and the retracting moves apart: a 10 ms grid, then a 1 ms
+grid around each direction's best point. Moves that end on a stop are left out (the stop
+re-zeros them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from hydrapos.calibration.model import Calibration, CalibrationError
+from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
+from hydrapos.io.tables import Log
+
+
+def _move_errors(logs: list[Log], ext, ret, stroke, on, off) -> dict[int, list[float]]:
+    """Per direction (+1, −1): the stroke error [m] at every sample of its moves, from each
+    move's command to the next move, relative to the error the move started with."""
+    out: dict[int, list[float]] = {1: [], -1: []}
+    settings = EstimatorSettings(delay_on=on, delay_off=off)
+    for log in logs:
+        x = log.channels["x"]
+        est = StrokeEstimator(ext, ret, stroke, x0=float(np.nan_to_num(x[0])), settings=settings)
+        o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
+        err = o["x"] - x
+        cmd = log.valve_cmd
+        changes = np.flatnonzero(np.diff(cmd)) + 1
+        bounds = np.r_[changes, len(cmd)]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if cmd[a] == 0 or (o["flags"][a:b] & 2).any():
+                continue  # holds, and moves that end on a stop (the stop re-zeros them)
+            end = np.flatnonzero(cmd[b:] != 0)
+            stop = b + (end[0] if end.size else len(cmd) - b) - 1  # the run-on lasts until the next move
+            window = err[a:stop + 1] - err[a - 1]
+            out[int(cmd[a])].extend(window[np.isfinite(window)].tolist())
+    return out
+
+
+def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None = None,
+                    max_delay: float = 0.3) -> tuple[Calibration, float]:
+    """The calibration with each direction's delays fitted to the moves of the logs, and the
+    RMS stroke error [m] they leave over those moves."""
+    for log in logs:
+        if "x" not in log.channels:
+            raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
+    ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+
+    def score(grid_on, grid_off):
+        table = {}
+        for on in grid_on:
+            for off in grid_off:
+                errs = _move_errors(logs, ext, ret, stroke, on, off)
+                table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
+        return table
+
+    coarse = np.arange(0.0, max_delay + 1e-9, 0.01)
+    table = score(coarse, coarse)
+    best = {}
+    for d in (1, -1):
+        scored = {k: v[d] for k, v in table.items() if np.isfinite(v[d])}
+        if not scored:
+            raise CalibrationError(f"the logs have no {'extending' if d > 0 else 'retracting'} move short of a stop")
+        on0, off0 = min(scored, key=scored.get)
+        fine = score(np.clip(on0 + np.arange(-0.01, 0.0105, 0.001), 0, None),
+                     np.clip(off0 + np.arange(-0.01, 0.0105, 0.001), 0, None))
+        best[d] = min(((k, v[d]) for k, v in fine.items()), key=lambda kv: kv[1])
+    (on_e, off_e), rms_e = best[1]
+    (on_r, off_r), rms_r = best[-1]
+    delays = {"delay_on": float(on_e), "delay_off": float(off_e),
+              "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
+    return replace(calibration, delays=delays), float(max(rms_e, rms_r))

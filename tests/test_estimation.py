@@ -141,3 +141,31 @@ def test_identified_valve_delays_bring_the_error_within_1_percent_of_stroke(dn20
         est = StrokeEstimator.from_calibration(tuned, 0.9, pipe="DN20")
         o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
         assert np.abs(o["x"] - r.true["x"]).max() < 9e-3, supply
+
+
+def test_estimate_and_calibrate_delays_commands(dn20, calibration, tmp_path, capsys):
+    import pandas as pd
+
+    from hydrapos.cli import main
+
+    calibration.save(tmp_path / "cal.toml")
+    r = Plant(dn20, supply_pressure=20e6, seed=31).run(SCHEDULE)[0]
+    r.to_parquet(tmp_path / "log.parquet")
+    code = main(["calibrate", "delays", str(tmp_path / "log.parquet"), "--calibration", str(tmp_path / "cal.toml"),
+                 "--pipe", "DN20", "-o", str(tmp_path / "cal2.toml")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "extend on" in out and "retract on" in out
+    code = main(["estimate", str(tmp_path / "log.parquet"), "--calibration", str(tmp_path / "cal2.toml"),
+                 "-o", str(tmp_path / "est.csv"), "--plot", str(tmp_path / "est.png")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    df = pd.read_csv(tmp_path / "est.csv")
+    assert len(df) == len(r) and {"x_est_mm", "sigma_mm", "flow_est_lpm", "flags", "x_sensor_mm"} <= set(df.columns)
+    assert "against the displacement sensor" in out and (tmp_path / "est.png").exists()
+    # a log without a displacement sensor cannot identify delays: one line, non-zero
+    (tmp_path / "nox.csv").write_text("time_s,valve_cmd,p_in_mpa,p_out_mpa\n0,0,20,0\n0.0005,1,19,0.1\n")
+    code = main(["calibrate", "delays", str(tmp_path / "nox.csv"), "--calibration", str(tmp_path / "cal.toml"),
+                 "-o", str(tmp_path / "x.toml")])
+    _, err = capsys.readouterr()
+    assert code != 0 and err.count("\n") == 1 and "needs a displacement sensor" in err

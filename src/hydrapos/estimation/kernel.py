@@ -29,13 +29,15 @@ STALLED = 8  # flow stopped far from any stop (a stall or a load): not re-zeroed
 NO_HOLD_REFERENCE = 16  # a move began without a hold before it: no stop detection
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _flow(k, force, n, a_in, a_out, p_in, p_out):
     drive = a_in * p_in - a_out * p_out - force
-    return k * drive**n if drive > 0.0 else 0.0
+    if drive <= 0.0:
+        return 0.0
+    return k * (math.sqrt(drive) if n == 0.5 else math.exp(n * math.log(drive)))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
     time does not increase."""

@@ -32,7 +32,6 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.model import FlowModel
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.estimation import StrokeEstimator
-from hydrapos.estimation.estimator import EstimatorSettings
 from hydrapos.experiments.paper import bench_sweep_runs, steady_points
 from hydrapos.io.tables import Log, Points
 from hydrapos.params import load_preset

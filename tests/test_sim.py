@@ -1,13 +1,10 @@
 """The time-domain plant: conservation, convergence, agreement with the steady model,
 the behaviours the paper reports, the step API, sensors and errors."""
 
-import dataclasses
-import math
 
 import numpy as np
 import pytest
 
-from hydrapos.params import load_preset
 from hydrapos.physics.operating_point import solve
 from hydrapos.physics.orifice import orifice_flow
 from hydrapos.physics.pipes import friction_dp, local_dp

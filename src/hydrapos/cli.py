@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from hydrapos.errors import HydraposError, OperatingPointError, ParameterError
+from hydrapos.errors import HydraposError, OperatingPointError
 from hydrapos.params import Circuit, load_circuit, load_preset, preset_names, preset_path
 from hydrapos.physics.operating_point import DIRECTIONS, minimum_inlet_pressure, solve
 from hydrapos.report.steady import format_point, format_sweep, point_records

@@ -241,6 +241,44 @@ def calibrate_points_cmd(file, output, preset, params_file, report_dir, as_json)
             click.echo(f"calibration written to {output}")
 
 
+@calibrate.command("logs")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")
+@click.option("--pipe", required=True, help="The pipe layout the logs were taken on (e.g. DN20).")
+@click.option("--self", "self_cal", is_flag=True,
+              help="Self-calibrate from full strokes (stop to stop), without a displacement sensor.")
+@circuit_options
+@click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (not with --self).")
+def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
+    """Calibrate from bench or field LOGS: with a displacement sensor, from the steady part
+    of each stroke (Eq. 31); with --self, from full strokes, whose volume is known."""
+    from hydrapos.calibration.points import calibrate_points, format_table
+    from hydrapos.calibration.strokes import points_from_logs, self_calibrate
+    from hydrapos.io import read_log
+
+    circuit = pick_circuit(preset, params_file)
+    data = [read_log(p) for p in logs]
+    if self_cal:
+        cal, strokes = self_calibrate(data, circuit, pipe)
+        for st in strokes:
+            click.echo(f"  full {st.direction:8s} stroke in {st.log}: {len(st.dt) / data[0].sample_rate:.2f} s of flow")
+        for m in cal.models.values():
+            sig = f" +/- {m.force_sigma / 1e3:.2f}" if m.force_sigma else " (assumed)"
+            click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
+                       f"F = {m.force / 1e3:.2f}{sig} kN")
+    else:
+        fit = calibrate_points(points_from_logs(data, circuit, pipe), circuit)
+        cal = fit.calibration
+        if as_json:
+            click.echo(json.dumps(fit.rows, indent=2))
+        else:
+            click.echo(format_table(fit))
+    if output:
+        cal.save(output)
+        if not as_json:
+            click.echo(f"calibration written to {output}")
+
+
 @calibrate.command("delays")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--calibration", "cal_file", type=click.Path(dir_okay=False, path_type=Path), required=True,

@@ -203,31 +203,18 @@ SWEEP_PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
 SWEEP_SCHEDULE = [Step(0, 1.0), Step(1, 120.0, True), Step(0, 1.0), Step(-1, 150.0, True), Step(0, 1.0)]
 
 
-def steady_points(r: SimResult, circuit: Circuit, pipe: str, window=(0.2, 0.8)) -> list[dict]:
-    """Average each steady stroke of a log into an operating point (DATA.md §2).
+def steady_points(r: SimResult, circuit: Circuit, pipe: str) -> list[dict]:
+    """Average each steady stroke of a run into an operating point (DATA.md §2), by the
+    method of :func:`hydrapos.calibration.strokes.points_from_logs` (Eq. 31 on the
+    displacement sensor)."""
+    from hydrapos.calibration.strokes import points_from_logs
+    from hydrapos.io.tables import Log
 
-    The steady part of a stroke is where the *measured* position lies between 20 % and
-    80 % of the stroke; there p_in and p_out are averaged and the flow on the
-    high-pressure side is A·dL/dt (Eq. 31), dL/dt fitted by least squares to the
-    displacement sensor.
-    """
-    rows = []
-    stroke = circuit.cylinder.stroke
-    for cmd, direction, area in ((1, "extend", circuit.cylinder.area_rodless), (-1, "retract", circuit.cylinder.area_rod)):
-        x = r.measured["x"]
-        sel = (r.valve_cmd == cmd) & (x > window[0] * stroke) & (x < window[1] * stroke)
-        if sel.sum() < 200:
-            continue
-        slope = np.polyfit(r.time[sel], x[sel], 1)[0]
-        rows.append({
-            "pipe": pipe,
-            "direction": direction,
-            "p_in_mpa": float(from_si(r.measured["p_in"][sel].mean(), "mpa")),
-            "p_out_mpa": float(from_si(r.measured["p_out"][sel].mean(), "mpa")),
-            "flow_lpm": float(from_si(abs(slope) * area, "lpm")),
-            "load_kn": float(from_si(r.true["f_ext"][sel].mean(), "kn")),
-        })
-    return rows
+    log = Log(Path(pipe), r.time, r.valve_cmd, dict(r.measured))
+    pts = points_from_logs([log], circuit, pipe)
+    return [{"pipe": pipe, "direction": str(pts.direction[i]), "p_in_mpa": float(from_si(pts.p_in[i], "mpa")),
+             "p_out_mpa": float(from_si(pts.p_out[i], "mpa")), "flow_lpm": float(from_si(pts.flow[i], "lpm")),
+             "load_kn": float(from_si(r.true["f_ext"][0], "kn"))} for i in range(len(pts))]
 
 
 def bench_sweep_runs(seed: int = 33, presets=("paper-dn10", "paper-dn20"),

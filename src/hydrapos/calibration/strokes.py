@@ -1,0 +1,193 @@
+"""Calibration from logs: steady strokes with a displacement sensor, and self-calibration
+from full strokes with none.
+
+**With a displacement sensor** (:func:`points_from_logs`): each move's steady part — where the
+measured position lies between 20 % and 80 % of the stroke — gives an operating point:
+mean p_in, mean p_out, and the flow A·dL/dt (Eq. 31), dL/dt fitted by least squares.
+
+**Without one** (:func:`full_strokes`, :func:`self_calibrate`): a stop is a known position.
+A move that starts at one stop and ends at the other has filled exactly stroke × A_in, so
+
+    k · ∫ max(A_in·p_in − A_out·p_out − F, 0)^½ dt = stroke · A_in
+
+over the time the fluid flowed. One stroke fixes k for an assumed F; strokes at several
+pressures fix F too (least squares on the strokes' relative volume error). This is what lets
+a face recalibrate itself as valves and emulsion age.
+
+Stops are found from the pressure signature: in hold p_in shows the supply pressure; while
+the piston moves the supply line and the pump's relief characteristic drop it; when the
+piston stops that drop vanishes. The flow starts where the drop (20 ms means) rises through
+half its level during the move and ends where it falls through it and stays below for 50 ms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.io.tables import Log, Points
+from hydrapos.params import Circuit
+from hydrapos.sim.sensors import moving_average
+
+SETTLE = 0.3  # s after a command before the drop's level is read (valve transient, ringing)
+MEAN = 0.02  # s: running mean of p_in for the signature
+BELOW = 0.05  # s the drop must stay below half its level
+
+
+def _moves(cmd: np.ndarray) -> list[tuple[int, int]]:
+    """(first, end) sample indices of the runs of one non-zero command."""
+    edges = np.flatnonzero(np.diff(cmd)) + 1
+    bounds = np.r_[0, edges, len(cmd)]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if cmd[a] != 0]
+
+
+def points_from_logs(logs: list[Log], circuit: Circuit, pipe: str, window=(0.2, 0.8)) -> Points:
+    """Operating points from the steady part of each move of logs with ``x`` (Eq. 31)."""
+    rows: list[tuple] = []
+    stroke = circuit.cylinder.stroke
+    for log in logs:
+        if "x" not in log.channels:
+            raise CalibrationError(f"{log.path}: no x_mm column; use self-calibration (--self) for logs "
+                                   "without a displacement sensor")
+        x = log.channels["x"]
+        for a, b in _moves(log.valve_cmd):
+            cmd = int(log.valve_cmd[a])
+            area = circuit.cylinder.area_rodless if cmd > 0 else circuit.cylinder.area_rod
+            seg = slice(a, b)
+            sel = np.isfinite(x[seg]) & (x[seg] > window[0] * stroke) & (x[seg] < window[1] * stroke)
+            if sel.sum() < 400:  # at least 0.2 s at 2 kHz of steady motion
+                continue
+            t = log.time[seg][sel]
+            slope = np.polyfit(t, x[seg][sel], 1)[0]
+            if slope * cmd <= 0:
+                continue
+            p_in = np.nanmean(log.channels["p_in"][seg][sel])
+            p_out = np.nanmean(log.channels["p_out"][seg][sel])
+            rows.append((pipe, "extend" if cmd > 0 else "retract", p_in, p_out, abs(slope) * area))
+    if not rows:
+        raise CalibrationError("no steady stroke found in the logs (a move must cross 20-80 % of the stroke)")
+    cols = list(zip(*rows))
+    return Points("logs", np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),
+                  np.array(cols[4]), np.zeros(len(rows)))
+
+
+@dataclass(frozen=True)
+class FullStroke:
+    """A move from one stop to the other: what flowed, and where it came from."""
+
+    log: str
+    direction: str
+    start: int  # first sample of the flow (the supply drop rising through half its level)
+    stop: int  # the sample where the piston reached the stop (the drop falling through it)
+    p_in: np.ndarray
+    p_out: np.ndarray
+    dt: np.ndarray
+
+
+LEVEL = 0.5  # s over which the drop's level is read, after SETTLE
+
+
+def _flow_window(time, p_in, a, b, p_hold, rate) -> tuple[int, int] | None:
+    """The samples [start, stop) of a move during which fluid flowed, from the signature:
+    the supply drop rises through half its level when the flow starts and falls through it
+    (for ``BELOW``) when the piston stops. Both crossings lag by the same running mean, so
+    the window's length is unbiased. None if the move did not end on a stop."""
+    d = p_hold - moving_average(p_in[a:b], max(1, int(MEAN * rate)))
+    t = time[a:b] - time[a]
+    window = (t > SETTLE) & (t <= SETTLE + LEVEL)
+    if window.sum() < int(0.1 * rate):
+        return None
+    level = np.nanmedian(d[window])
+    if not level > 0.05e6:
+        return None
+    half = 0.5 * level
+    below = (d < half) & (t > SETTLE + LEVEL)  # a stop comes after the level was read
+    run = int(BELOW * rate)
+    stop = None
+    for i in np.flatnonzero(below):
+        if i + run <= len(below) and below[i:i + run].all():
+            stop = int(i)
+            break
+    if stop is None:
+        return None
+    rising = np.flatnonzero(d[:stop] >= half)
+    return (a + int(rising[0]), a + stop) if rising.size else None
+
+
+def full_strokes(log: Log) -> list[FullStroke]:
+    """The full strokes of a log (no displacement sensor needed)."""
+    rate = log.sample_rate
+    cmd, time, p_in, p_out = log.valve_cmd, log.time, log.channels["p_in"], log.channels["p_out"]
+    out = []
+    last_stop: int | None = None  # the command direction of the stop the piston rests at
+    for a, b in _moves(cmd):
+        hold = slice(max(0, a - int(0.5 * rate)), a)
+        before = np.nanmedian(p_in[hold]) if a > 0 and (cmd[hold] == 0).all() else np.nan
+        window = _flow_window(time, p_in, a, b, before, rate) if np.isfinite(before) else None
+        direction = int(cmd[a])
+        if window is not None and last_stop == -direction:
+            start, stop = window
+            seg = slice(start, stop)
+            dt = np.diff(time[start - 1:stop])
+            out.append(FullStroke(str(log.path), "extend" if direction > 0 else "retract", start, stop,
+                                  p_in[seg], p_out[seg], dt))
+        last_stop = direction if window is not None else None
+    return out
+
+
+def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: float) -> tuple[float, float, float, float]:
+    """k, F and their standard errors from full strokes (F fixed to force0 with one stroke)."""
+    a_in, a_out = areas
+
+    def integral(force):
+        return np.array([np.nansum(np.sqrt(np.maximum(a_in * s.p_in - a_out * s.p_out - force, 0.0)) * s.dt)
+                         for s in strokes])
+
+    if len(strokes) == 1:
+        k = volume / float(integral(force0)[0])
+        return k, force0, np.nan, np.nan
+    drives = [np.nanmedian(a_in * s.p_in - a_out * s.p_out) for s in strokes]
+    upper = 0.95 * min(drives)
+
+    def residual(theta):
+        k, force = np.exp(theta[0]), theta[1] * upper
+        return k * integral(force) / volume - 1.0
+
+    k0 = volume / float(np.mean(integral(0.0)))
+    res = least_squares(residual, [np.log(k0), force0 / upper], bounds=([-np.inf, -0.5], [np.inf, 0.99]))
+    k, force = float(np.exp(res.x[0])), float(res.x[1] * upper)
+    sigma = (np.nan, np.nan)
+    if len(strokes) > 2:
+        s2 = float(res.fun @ res.fun) / (len(strokes) - 2)
+        try:
+            cov = np.linalg.inv(res.jac.T @ res.jac) * s2
+            sigma = (k * np.sqrt(cov[0, 0]), upper * np.sqrt(cov[1, 1]))
+        except np.linalg.LinAlgError:
+            pass
+    return k, force, sigma[0], sigma[1]
+
+
+def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str,
+                   prior: Calibration | None = None) -> tuple[Calibration, list[FullStroke]]:
+    """Flow models from the full strokes of logs, without a displacement sensor.
+
+    With one stroke in a direction F is taken from ``prior`` (or the circuit's Coulomb
+    friction); with several, F is fitted too.
+    """
+    strokes = [s for log in logs for s in full_strokes(log)]
+    cyl = circuit.cylinder
+    models = {}
+    for direction in ("extend", "retract"):
+        own = [s for s in strokes if s.direction == direction]
+        if not own:
+            raise CalibrationError(f"no full {direction} stroke (stop to stop) found in the logs")
+        areas = (cyl.area_rodless, cyl.area_rod) if direction == "extend" else (cyl.area_rod, cyl.area_rodless)
+        force0 = prior.model(pipe, direction).force if prior else circuit.load.coulomb_friction
+        k, force, k_sig, f_sig = _fit_direction(own, areas, cyl.stroke * areas[0], force0)
+        models[(pipe, direction)] = FlowModel(pipe, direction, "orifice", areas[0], areas[1], k, force, 0.5,
+                                              k_sigma=float(np.nan_to_num(k_sig)),
+                                              force_sigma=float(np.nan_to_num(f_sig)), n_points=len(own))
+    return Calibration(models, source="self-calibration from full strokes"), strokes

@@ -1,0 +1,85 @@
+"""Calibration from logs: steady strokes with a displacement sensor (Eq. 31), and
+self-calibration from full strokes without one."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hydrapos.calibration.model import CalibrationError
+from hydrapos.calibration.strokes import full_strokes, points_from_logs, self_calibrate
+from hydrapos.cli import main
+from hydrapos.io.tables import Log
+from hydrapos.physics.operating_point import solve
+from hydrapos.sim.plant import Plant, Step
+
+CYCLE = [Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
+         Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.4), Step(0, 0.5)]
+
+
+@pytest.fixture(scope="module")
+def runs(dn20):
+    return [Plant(dn20, supply_pressure=p, seed=s).run(CYCLE)[0] for p, s in ((8e6, 1), (16e6, 2), (28e6, 3))]
+
+
+def _log(r, with_x):
+    channels = {k: v for k, v in r.measured.items() if with_x or k != "x"}
+    return Log(Path(f"sim-{r.supply_pressure if hasattr(r, 'supply_pressure') else ''}"), r.time, r.valve_cmd, channels)
+
+
+def test_full_strokes_are_found_from_pressure_alone(runs):
+    log = _log(runs[1], with_x=False)
+    strokes = full_strokes(log)
+    # the first extension starts from rest at 0, but nothing says so in the log: it does not
+    # count; the retraction (stop to stop) and the second extension do
+    assert [s.direction for s in strokes] == ["retract", "extend"]
+    x = runs[1].true["x"]
+    for s in strokes:
+        assert abs(x[s.stop] - (0.0 if s.direction == "retract" else 0.9)) < 2e-3  # at the stop
+        # ... having left the other; in hold after a retraction the locked rod-less chamber
+        # decompresses and pushes the rod out a little (2 mm here), so allow 3 mm
+        assert abs(x[s.start] - (0.9 if s.direction == "retract" else 0.0)) < 3e-3
+
+
+def test_self_calibration_recovers_the_flow_within_3_percent(dn20, runs):
+    """Three logs without a displacement sensor, 8-28 MPa: the self-calibrated model's flow
+    against the steady model of the same circuit. Measured: 1-2.6 % low (the flow window runs
+    40-80 ms longer than the motion, while the hoses fill and after the stop)."""
+    cal, strokes = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
+    assert len(strokes) == 6
+    for direction in ("extend", "retract"):
+        m = cal.model("DN20", direction)
+        for p_in in (8e6, 16e6, 28e6):
+            model = float(m.flow(p_in, 0.05e6))
+            truth = float(solve(dn20, direction, p_in, 0.05e6).flow)
+            assert model == pytest.approx(truth, rel=0.03), (direction, p_in)
+
+
+def test_points_from_sensor_logs(dn20, runs):
+    pts = points_from_logs([_log(r, True) for r in runs], dn20, "DN20")
+    assert len(pts) == 9  # every move crosses 20-80 % of the stroke
+    for i in range(len(pts)):
+        model = float(solve(dn20, pts.direction[i], pts.p_in[i], pts.p_out[i]).flow)
+        assert pts.flow[i] == pytest.approx(model, rel=0.02)
+
+
+def test_self_calibration_needs_full_strokes(dn20):
+    r = Plant(dn20, supply_pressure=20e6).run([Step(0, 1.0), Step(1, 1.0), Step(0, 1.0)])[0]
+    with pytest.raises(CalibrationError, match="no full extend stroke"):
+        self_calibrate([_log(r, False)], dn20, "DN20")
+
+
+def test_calibrate_logs_commands(runs, tmp_path, capsys):
+    paths = []
+    for i, r in enumerate(runs):
+        paths.append(str(r.to_parquet(tmp_path / f"run{i}.parquet")))
+    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "-o", str(tmp_path / "self.toml")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "from 3 full strokes" in out and (tmp_path / "self.toml").exists()
+    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    import json
+
+    assert len(json.loads(out)) == 9

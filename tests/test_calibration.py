@@ -101,3 +101,35 @@ def test_simulated_bench_points_fit_within_the_paper_claims(tmp_path, dn20):
     # the paper: within 5 % above 10 MPa, 13 % at 5-10 MPa; hydrapos must do clearly better
     for r in fit.rows:
         assert r["loo_error_pct"] < (3.0 if r["p_in_mpa"] > 10 else 5.0), r
+
+
+def test_component_drops_by_hand(tmp_path):
+    """Q = k sqrt(dp): a valve of 250 L/min at 5 MPa (k = 111.80) and a check valve of
+    400 L/min at 2 MPa (k = 282.84) in series: 1/k^2 = 1/111.80^2 + 1/282.84^2, k = 103.97."""
+    from hydrapos.calibration.drops import fit_drops, read_drops
+
+    lines = ["pipe,direction,p_sys_mpa,flow_lpm,dp_valve_in_mpa,dp_check_in_mpa,notes"]
+    for q in (50.0, 100.0, 200.0, 300.0):
+        lines.append(f"DN20,extend,20,{q},{(q / 111.80339887) ** 2},{(q / 282.84271247) ** 2},x")
+    (tmp_path / "d.csv").write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning, match="notes"):
+        rows = fit_drops(read_drops(tmp_path / "d.csv"))
+    by = {r["component"]: r for r in rows}
+    assert by["valve_in"]["k_lpm_sqrtmpa"] == pytest.approx(111.80, rel=1e-4)
+    assert by["check_in"]["intercept_lpm"] == pytest.approx(0.0, abs=1e-6)
+    assert by["in side in series (Eqs. 11, 14)"]["k_lpm_sqrtmpa"] == pytest.approx(103.97, rel=1e-4)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace("dp_valve_in_mpa", "valve_mpa"), "no dp_<component>_mpa column"),
+    (lambda t: t.replace(",extend,", ",upward,", 1), "row 2, column direction"),
+    (lambda t: t.replace(",0.2\n", ",-0.2\n", 1), "row 2, column dp_valve_in_mpa: -0.2 is a negative"),
+])
+def test_bad_drop_tables(tmp_path, edit, message):
+    from hydrapos.calibration.drops import read_drops
+    from hydrapos.io import DataError
+
+    text = "pipe,direction,p_sys_mpa,flow_lpm,dp_valve_in_mpa\nDN20,extend,20,50,0.2\n"
+    (tmp_path / "d.csv").write_text(edit(text))
+    with pytest.raises(DataError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_drops(tmp_path / "d.csv")

@@ -241,6 +241,18 @@ def calibrate_points_cmd(file, output, preset, params_file, report_dir, as_json)
             click.echo(f"calibration written to {output}")
 
 
+@calibrate.command("drops")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the fits as JSON.")
+def calibrate_drops(file, as_json):
+    """Each component's flow coefficient from its pressure drop against flow (shared/DATA.md
+    section 3, the paper's Figs. 9-10), and their series combination (Eqs. 11, 14)."""
+    from hydrapos.calibration.drops import fit_drops, format_drops, read_drops
+
+    rows = fit_drops(read_drops(file))
+    click.echo(json.dumps(rows, indent=2) if as_json else format_drops(rows))
+
+
 @calibrate.command("logs")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")

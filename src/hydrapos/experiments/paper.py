@@ -217,6 +217,33 @@ def steady_points(r: SimResult, circuit: Circuit, pipe: str) -> list[dict]:
              "load_kn": float(from_si(r.true["f_ext"][0], "kn"))} for i in range(len(pts))]
 
 
+#: component drops the bench's sensors show (DATA.md §3 name -> upstream, downstream per direction)
+BENCH_DROPS = {
+    "extend": {"valve_in": ("p_in", "p_c2"), "line_in": ("p_c2", "p_rodless"), "line_out": ("p_rod", "p_c1"),
+               "valve_out": ("p_c1", "p_out")},
+    "retract": {"valve_in": ("p_in", "p_c1"), "line_in": ("p_c1", "p_rod"), "line_out": ("p_rodless", "p_c2"),
+                "valve_out": ("p_c2", "p_out")},
+}
+
+
+def steady_drops(r: SimResult, circuit: Circuit, pipe: str, window=(0.2, 0.8)) -> list[dict]:
+    """Component drops averaged over each steady stroke (DATA.md §3), from the measured
+    pressures at P, C1, C2, both chambers and the return, and the flow by Eq. (31)."""
+    rows = []
+    stroke, x = circuit.cylinder.stroke, r.measured["x"]
+    for cmd, direction in ((1, "extend"), (-1, "retract")):
+        sel = (r.valve_cmd == cmd) & (x > window[0] * stroke) & (x < window[1] * stroke)
+        if sel.sum() < 400:
+            continue
+        area = circuit.cylinder.area_rodless if cmd > 0 else circuit.cylinder.area_rod
+        row = {"pipe": pipe, "direction": direction, "p_sys_mpa": float(from_si(r.measured["p_in"][sel].mean(), "mpa")),
+               "flow_lpm": float(from_si(abs(np.polyfit(r.time[sel], x[sel], 1)[0]) * area, "lpm"))}
+        for name, (a, b) in BENCH_DROPS[direction].items():
+            row[f"dp_{name}_mpa"] = float(from_si(max((r.measured[a][sel] - r.measured[b][sel]).mean(), 0.0), "mpa"))
+        rows.append(row)
+    return rows
+
+
 def bench_sweep_runs(seed: int = 33, presets=("paper-dn10", "paper-dn20"),
                      pressures_mpa=None) -> list[tuple[str, float, Circuit, SimResult]]:
     """Full-stroke extend and retract at 5 ... 30 MPa, DN10 and DN20 (section 3.3)."""
@@ -238,13 +265,16 @@ def bench_sweep(out: Path) -> list[Path]:
     runs = bench_sweep_runs()
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    points, paths = [], []
+    points, drops, paths = [], [], []
     for name, p, c, r in runs:
         paths.append(r.to_parquet(logs / f"{name}-{p:g}MPa.parquet"))
         points += steady_points(r, c, name.split("-")[-1].upper())
+        drops += steady_drops(r, c, name.split("-")[-1].upper())
     table = pd.DataFrame(points)
     csv = out / "operating_points.csv"
     table.to_csv(csv, index=False, float_format="%.4f")
+    drops_csv = out / "component_drops.csv"
+    pd.DataFrame(drops).to_csv(drops_csv, index=False, float_format="%.4f")
     plt = _figure()
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
     for a, direction in zip(ax, ("extend", "retract")):
@@ -260,7 +290,7 @@ def bench_sweep(out: Path) -> list[Path]:
         a.set_xlabel("p_in [MPa]")
         a.set_ylabel("flow [L/min]")
     png = _finish(fig, ax, "bench-sweep: steady operating points from full strokes (Eq. 31)", out / "bench-sweep.png")
-    return [csv, png] + paths
+    return [csv, drops_csv, png] + paths
 
 
 EXPERIMENTS: dict[str, tuple[Callable[[Path], list[Path]], str]] = {

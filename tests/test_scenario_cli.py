@@ -156,7 +156,7 @@ def test_bench_sweep_writes_operating_points(tmp_path, monkeypatch):
     paths = paper.run_experiment("bench-sweep", tmp_path)
     table = pd.read_csv(tmp_path / "operating_points.csv")
     assert list(table.columns) == ["pipe", "direction", "p_in_mpa", "p_out_mpa", "flow_lpm", "load_kn"]
-    assert len(table) == 8 and set(table["pipe"]) == {"DN10", "DN20"}
+    assert len(table) == 12 and set(table["pipe"]) == {"DN10", "DN20"}  # 2 pressures x 2 pipes x 3 strokes
     # flows from the displacement sensor (Eq. 31) agree with the steady model within 2 %
     for row in table.itertuples():
         c = load_preset(f"paper-{row.pipe.lower()}")

@@ -200,7 +200,10 @@ def paper_fig8(out: Path) -> list[Path]:
 # ---------------------------------------------------------------- bench-sweep
 
 SWEEP_PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
-SWEEP_SCHEDULE = [Step(0, 1.0), Step(1, 120.0, True), Step(0, 1.0), Step(-1, 150.0, True), Step(0, 1.0)]
+#: the test method of section 3.3, with the valve held 0.5 s past each stop as an operator
+#: would: extend, retract and extend again, stop to stop (what self-calibration needs)
+SWEEP_SCHEDULE = [Step(0, 1.0), Step(1, 120.0, True), Step(1, 0.5), Step(0, 1.0), Step(-1, 150.0, True),
+                  Step(-1, 0.5), Step(0, 1.0), Step(1, 120.0, True), Step(1, 0.5), Step(0, 1.0)]
 
 
 def steady_points(r: SimResult, circuit: Circuit, pipe: str) -> list[dict]:

@@ -61,16 +61,14 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
                 s[T_CHANGE] = t
             c = s[CMD]
             if raw != c:
-                on = pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]
-                off = pr[DELAY_OFF_E] if c > 0.0 else pr[DELAY_OFF_R]
+                # a reversal is a close then an open, both timed from the one command
                 if c == 0.0:
-                    delay = on
-                elif raw == 0.0:
-                    delay = off
-                else:
-                    delay = max(on, off)
-                if t - s[T_CHANGE] >= delay:
-                    c = raw
+                    if t - s[T_CHANGE] >= (pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]):
+                        c = raw
+                elif t - s[T_CHANGE] >= (pr[DELAY_OFF_E] if c > 0.0 else pr[DELAY_OFF_R]):
+                    c = 0.0
+                    if raw != 0.0 and t - s[T_CHANGE] >= (pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]):
+                        c = raw
             pi = p_in[i, j]
             po = p_out[i, j]
             good = math.isfinite(pi) and math.isfinite(po) and -0.5e6 <= pi <= pr[P_MAX] and -0.5e6 <= po <= pr[P_MAX]

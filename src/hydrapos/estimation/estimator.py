@@ -149,19 +149,25 @@ class StrokeEstimator:
         """
         time = np.asarray(time, dtype=float)
         one = np.ndim(p_in) == 1
-        cmd = np.asarray(valve_cmd, dtype=float).reshape(len(time), -1)
-        pin = np.asarray(p_in, dtype=float).reshape(len(time), -1)
-        pout = np.asarray(p_out, dtype=float).reshape(len(time), -1)
-        if pin.shape[1] != self.n or cmd.shape[1] != self.n:
-            raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[1]}")
+        m = len(time)
+
+        def cylinder_major(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
+            return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(m, -1).T)
+
+        cmd, pin, pout = cylinder_major(valve_cmd), cylinder_major(p_in), cylinder_major(p_out)
+        if pin.shape[0] != self.n or cmd.shape[0] != self.n:
+            raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[0]}")
         out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow")}
         flags = np.zeros(pin.shape, dtype=np.int64)
+        before = self.state[0, EK.T_LAST]
         bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], flags)
         if bad >= 0:
-            raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not follow "
-                                f"{self.state[0, EK.T_LAST]:g} s; time must strictly increase")
-        self.samples_seen += len(time)
+            prev = time[bad - 1] if bad > 0 else before
+            raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not "
+                                f"follow {prev:g} s; time must strictly increase")
+        self.samples_seen += m
         out["flags"] = flags
+        out = {k: v.T for k, v in out.items()}  # back to (M, N)
         if one:
             out = {k: v[:, 0] for k, v in out.items()}
         return out

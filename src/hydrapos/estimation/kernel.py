@@ -40,107 +40,122 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out):
 @njit(cache=True, error_model="numpy")
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
-    time does not increase."""
-    m, n = cmd.shape
-    for i in range(m):
-        t = time[i]
-        for j in range(n):
-            s = state[j]
-            pr = prm[j]
+    time does not increase. Arrays are cylinder-major, (N, M): each cylinder runs through its
+    contiguous row with its state in locals."""
+    n, m = cmd.shape
+    if n == 0 or m == 0:
+        return -1
+    t_prev = state[0, T_LAST]
+    have = state[0, HAVE_T] > 0.0
+    for i in range(m):  # one time axis for all cylinders: check it once
+        if have and not time[i] > t_prev:
+            return i
+        t_prev = time[i]
+        have = True
+    for j in range(n):
+        pr = prm[j]
+        k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
+        k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
+        stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
+        tau_f, tau_d, frac, min_drop = pr[TAU_F], pr[TAU_D], pr[STOP_FRAC], pr[STOP_MIN_DROP]
+        min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
+        on_e, off_e, on_r, off_r = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+        st = state[j]
+        x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
+        d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
+        have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
+        for i in range(m):
+            t = time[i]
             flag = 0
-            if s[HAVE_T] > 0.0 and not t > s[T_LAST]:
-                return i
-            dt = t - s[T_LAST] if s[HAVE_T] > 0.0 else 0.0
-            s[T_LAST] = t
-            s[HAVE_T] = 1.0
-            # the valve acts on a command after its response time (per direction): the flow starts delay_on
-            # after an open command and ends delay_off after a close (or a reversal)
-            raw = cmd[i, j]
-            if raw != s[CMD_RAW]:
-                s[CMD_RAW] = raw
-                s[T_CHANGE] = t
-            c = s[CMD]
+            dt = t - t_last if have_t > 0.0 else 0.0
+            t_last = t
+            have_t = 1.0
+            # the valve acts on a command after its response time (per direction); a reversal
+            # is a close then an open, both timed from the one command
+            raw = cmd[j, i]
+            if raw != cmd_raw:
+                cmd_raw = raw
+                t_change = t
+            c_new = c
             if raw != c:
-                # a reversal is a close then an open, both timed from the one command
                 if c == 0.0:
-                    if t - s[T_CHANGE] >= (pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]):
-                        c = raw
-                elif t - s[T_CHANGE] >= (pr[DELAY_OFF_E] if c > 0.0 else pr[DELAY_OFF_R]):
-                    c = 0.0
-                    if raw != 0.0 and t - s[T_CHANGE] >= (pr[DELAY_ON_E] if raw > 0.0 else pr[DELAY_ON_R]):
-                        c = raw
-            pi = p_in[i, j]
-            po = p_out[i, j]
-            good = math.isfinite(pi) and math.isfinite(po) and -0.5e6 <= pi <= pr[P_MAX] and -0.5e6 <= po <= pr[P_MAX]
-            if c != s[CMD]:  # a new command: a new move (or a hold)
-                if c != 0 and s[CMD] == 0 and s[HAVE_HOLD] == 0.0:
+                    if t - t_change >= (on_e if raw > 0.0 else on_r):
+                        c_new = raw
+                elif t - t_change >= (off_e if c > 0.0 else off_r):
+                    c_new = 0.0
+                    if raw != 0.0 and t - t_change >= (on_e if raw > 0.0 else on_r):
+                        c_new = raw
+            pi = p_in[j, i]
+            po = p_out[j, i]
+            good = math.isfinite(pi) and math.isfinite(po) and -0.5e6 <= pi <= p_max and -0.5e6 <= po <= p_max
+            if c_new != c:  # a new effective command: a new move (or a hold)
+                if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
                     flag |= NO_HOLD_REFERENCE
-                s[CMD] = c
-                s[T_MOVE] = 0.0
-                s[D_SLOW] = 0.0
-                s[D_PEAK] = 0.0
-                s[T_BELOW] = 0.0
-                if c != 0:
-                    s[AT_STOP] = 0.0
-                    if s[HAVE_HOLD] > 0.0:
-                        s[P_FILT] = s[P_HOLD]
-            if c == 0:
-                q = 0.0
+                c = c_new
+                t_move = 0.0
+                d_slow = 0.0
+                d_peak = 0.0
+                t_below = 0.0
+                if c != 0.0:
+                    at_stop = 0.0
+                    if have_hold > 0.0:
+                        p_filt = p_hold
+            q = 0.0
+            if c == 0.0:
                 if good and raw == 0.0:  # the supply pressure at rest: the stop detector's reference
-                    w = dt / (pr[TAU_D] + dt) if s[HAVE_HOLD] > 0.0 else 1.0
-                    s[P_HOLD] += w * (pi - s[P_HOLD])
-                    s[HAVE_HOLD] = 1.0
-            elif s[AT_STOP] > 0.0:
-                q = 0.0
+                    w = dt / (tau_d + dt) if have_hold > 0.0 else 1.0
+                    p_hold += w * (pi - p_hold)
+                    have_hold = 1.0
+            elif at_stop > 0.0:
                 flag |= AT_A_STOP
             else:
-                s[T_MOVE] += dt
+                t_move += dt
                 if good:
-                    if c > 0:
-                        q = _flow(pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E], pi, po)
+                    if c > 0.0:
+                        q = _flow(k_e, f_e, n_e, ain_e, aout_e, pi, po)
                     else:
-                        q = _flow(pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R], pi, po)
-                    s[Q_LAST] = q
+                        q = _flow(k_r, f_r, n_r, ain_r, aout_r, pi, po)
+                    q_last = q
                     # stop detector: the drop along the supply line (hold level - p_in) vanishes
-                    wf = dt / (pr[TAU_F] + dt)
-                    s[P_FILT] += wf * (pi - s[P_FILT])
-                    if s[HAVE_HOLD] > 0.0:
-                        d = s[P_HOLD] - s[P_FILT]
-                        wd = dt / (pr[TAU_D] + dt)
-                        s[D_SLOW] += wd * (d - s[D_SLOW])
-                        if s[T_MOVE] > pr[STOP_MIN_TIME] and s[D_SLOW] > s[D_PEAK]:
-                            s[D_PEAK] = s[D_SLOW]
-                        below = s[T_MOVE] > 2.0 * pr[STOP_MIN_TIME] and d < pr[STOP_FRAC] * s[D_PEAK]
-                        s[T_BELOW] = s[T_BELOW] + dt if below else 0.0
-                        if s[D_PEAK] > pr[STOP_MIN_DROP] and s[T_BELOW] >= pr[STOP_HOLD]:
-                            target = pr[STROKE] if c > 0 else 0.0
-                            if abs(s[X] - target) <= max(4.0 * s[SIG], 0.05 * pr[STROKE]):
-                                s[X] = target
-                                s[SIG] = pr[STOP_SIGMA]
-                                s[AT_STOP] = 1.0
+                    p_filt += dt / (tau_f + dt) * (pi - p_filt)
+                    if have_hold > 0.0:
+                        d = p_hold - p_filt
+                        d_slow += dt / (tau_d + dt) * (d - d_slow)
+                        if t_move > min_time and d_slow > d_peak:
+                            d_peak = d_slow
+                        below = t_move > 2.0 * min_time and d < frac * d_peak
+                        t_below = t_below + dt if below else 0.0
+                        if d_peak > min_drop and t_below >= stop_hold:
+                            target = stroke if c > 0.0 else 0.0
+                            if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
+                                x = target
+                                sig = stop_sig
+                                at_stop = 1.0
                                 flag |= STOP_DETECTED
                                 q = 0.0
                             else:  # far from the stop: a stall, or a false alarm; say so, keep going
                                 flag |= STALLED
-                                s[T_BELOW] = 0.0
+                                t_below = 0.0
                 else:
-                    q = s[Q_LAST]  # hold the last good flow through a dropout
-                    flag |= BAD_SAMPLE
+                    q = q_last  # hold the last good flow through a dropout
                 if q > 0.0:
-                    a_in = pr[AIN_E] if c > 0 else pr[AIN_R]
-                    dx = q / a_in * dt * (1.0 if c > 0 else -1.0)
-                    s[X] += dx
+                    a_in = ain_e if c > 0.0 else ain_r
+                    dx = q / a_in * dt
+                    x += dx if c > 0.0 else -dx
                     # a bias in the flow model accumulates: the uncertainty grows with |dx|,
                     # at the model's own rate, or at 100 % through a dropout
-                    s[SIG] += (pr[SIG_REL] if good else 1.0) * abs(dx)
-                    if s[X] > pr[STROKE]:
-                        s[X] = pr[STROKE]
-                    elif s[X] < 0.0:
-                        s[X] = 0.0
+                    sig += (sig_rel if good else 1.0) * dx
+                    if x > stroke:
+                        x = stroke
+                    elif x < 0.0:
+                        x = 0.0
             if not good:
                 flag |= BAD_SAMPLE
-            x_out[i, j] = s[X]
-            sig_out[i, j] = min(s[SIG], pr[STROKE])
-            q_out[i, j] = q
-            flags_out[i, j] = flag
+            x_out[j, i] = x
+            sig_out[j, i] = sig if sig < stroke else stroke
+            q_out[j, i] = q
+            flags_out[j, i] = flag
+        st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
+        st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
+        st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
     return -1

@@ -8,8 +8,8 @@ Prints:
 - streaming: 1500 cylinders at 2 kHz fed in 10 ms chunks, the share of one core it takes;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals): the stroke error's worst
-  case and 95th percentile over every sample, with the valve delays identified from one
-  sensor log, without them, and for the paper's plain model (Eq. 15/27 through the origin,
+  case and 95th percentile over every sample, with the valve delays identified from two
+  sensor logs (10 and 28 MPa), without them, and for the paper's plain model (Eq. 15/27 through the origin,
   F = 0, k from the structure of Eqs. 11, 14, 24, 26: filter, valve, check valve, breaker).
 
 Targets (issue 4): >= 5e7 samples/s in batch; streaming 1500 cylinders at 2 kHz in <= 5 % of
@@ -65,9 +65,11 @@ def calibrate(circuit):
                  np.array([r["p_in_mpa"] for r in rows]) * 1e6, np.array([r["p_out_mpa"] for r in rows]) * 1e6,
                  np.array([r["flow_lpm"] for r in rows]) / 60000, np.zeros(len(rows)))
     cal = calibrate_points(pts, circuit).calibration
-    train = Plant(circuit, supply_pressure=18e6, seed=9).run(MOVES)[0]
-    log = Log(Path("train"), train.time, train.valve_cmd, dict(train.measured))
-    tuned, _ = identify_delays([log], cal, circuit.cylinder.stroke, "DN20")
+    logs = []
+    for p, seed in ((10e6, 9), (28e6, 8)):
+        train = Plant(circuit, supply_pressure=p, seed=seed).run(MOVES)[0]
+        logs.append(Log(Path(f"train-{p / 1e6:g}"), train.time, train.valve_cmd, dict(train.measured)))
+    tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
     return cal, tuned
 
 
@@ -130,8 +132,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
     cal, tuned = calibrate(circuit)
-    d = {k: round(v * 1e3) for k, v in tuned.delays.items()}
-    print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from one 18 MPa log: {d} ms")
+    d = {k: round(v * 1e3, 2) if not k.startswith("delay_slope") else round(v * 1e9, 2)
+         for k, v in tuned.delays.items() if k != "delay_pressure"}
+    print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from two sensor logs at 10 and "
+          f"28 MPa: {d} (ms; slopes ms/MPa)")
     batch_rate, share = speed(cal)
     print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
     acc = accuracy(circuit, cal, tuned)

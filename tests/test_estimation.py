@@ -169,3 +169,23 @@ def test_estimate_and_calibrate_delays_commands(dn20, calibration, tmp_path, cap
                  "-o", str(tmp_path / "x.toml")])
     _, err = capsys.readouterr()
     assert code != 0 and err.count("\n") == 1 and "needs a displacement sensor" in err
+
+
+def test_delays_from_logs_at_two_pressures_drift_with_pressure(dn20, calibration, tmp_path):
+    from hydrapos.calibration.delays import identify_delays
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.io import read_log
+
+    logs = []
+    for p, seed in ((10e6, 5), (28e6, 6)):
+        r = Plant(dn20, supply_pressure=p, seed=seed).run(SCHEDULE)[0]
+        logs.append(read_log(r.to_parquet(tmp_path / f"l{seed}.parquet")))
+    tuned, rms = identify_delays(logs, calibration, 0.9, "DN20")
+    assert {"delay_slope_on", "delay_slope_off_retract", "delay_pressure"} <= set(tuned.delays)
+    assert 10e6 < tuned.delays["delay_pressure"] < 28e6 and rms < 5e-3
+    tuned.save(tmp_path / "cal.toml")
+    back = Calibration.load(tmp_path / "cal.toml")
+    for key, value in tuned.delays.items():
+        assert back.delays[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
+    est = StrokeEstimator.from_calibration(back, 0.9, pipe="DN20")
+    assert est.settings.delay_slope_on == pytest.approx(tuned.delays["delay_slope_on"])

@@ -310,9 +310,13 @@ def calibrate_delays(logs, cal_file, output, pipe, preset, params_file):
     cal, rms = identify_delays([read_log(p) for p in logs], Calibration.load(cal_file), circuit.cylinder.stroke, pipe)
     cal.save(output)
     d = {k: v * 1e3 for k, v in cal.delays.items()}
-    click.echo(f"valve delays from {len(logs)} log(s): extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
+    at = f" at {cal.delays['delay_pressure'] / 1e6:.1f} MPa" if "delay_pressure" in cal.delays else ""
+    click.echo(f"valve delays from {len(logs)} log(s){at}: extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
                f"retract on {d['delay_on_retract']:.0f} / off {d['delay_off_retract']:.0f} ms; "
                f"RMS stroke error over the moves {rms * 1e3:.2f} mm -> {output}")
+    if "delay_pressure" in cal.delays:
+        slopes = ", ".join(f"{k[12:]} {v * 1e9:+.2f}" for k, v in cal.delays.items() if k.startswith("delay_slope_"))
+        click.echo(f"  change with supply pressure (ms/MPa): {slopes}")
 
 
 @cli.command()

@@ -46,10 +46,38 @@ def _move_errors(logs: list[Log], ext, ret, stroke, on, off) -> dict[int, list[f
     return out
 
 
+def _hold_pressure(log: Log) -> float:
+    """The supply pressure a log ran at: p_in at rest."""
+    rest = log.valve_cmd == 0
+    return float(np.nanmedian(log.channels["p_in"][rest])) if rest.any() else float("nan")
+
+
 def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None = None,
                     max_delay: float = 0.3) -> tuple[Calibration, float]:
     """The calibration with each direction's delays fitted to the moves of the logs, and the
-    RMS stroke error [m] they leave over those moves."""
+    RMS stroke error [m] they leave over those moves.
+
+    Logs at supply pressures more than 5 MPa apart are fitted one pressure at a time, and
+    each delay becomes a straight line in the supply pressure (``delay_slope_*``)."""
+    pressures = np.array([_hold_pressure(log) for log in logs])
+    if np.all(np.isfinite(pressures)) and np.ptp(pressures) > 5e6:
+        fits = [_identify(logs[i:i + 1], calibration, stroke, pipe, max_delay) for i in range(len(logs))]
+        delays: dict[str, float] = {}
+        p_ref = float(np.mean(pressures))
+        for name in fits[0][0]:
+            values = np.array([f[0][name] for f in fits])
+            slope, intercept = np.polyfit(pressures - p_ref, values, 1)
+            delays[name] = float(intercept)
+            delays[name.replace("delay_", "delay_slope_")] = float(slope)
+        delays["delay_pressure"] = p_ref
+        return replace(calibration, delays=delays), float(max(f[1] for f in fits))
+    found, rms = _identify(logs, calibration, stroke, pipe, max_delay)
+    return replace(calibration, delays=found), rms
+
+
+def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None,
+              max_delay: float) -> tuple[dict[str, float], float]:
+    """Constant delays per direction for a set of logs."""
     for log in logs:
         if "x" not in log.channels:
             raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
@@ -78,4 +106,4 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     (on_r, off_r), rms_r = best[-1]
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),
               "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
-    return replace(calibration, delays=delays), float(max(rms_e, rms_r))
+    return delays, float(max(rms_e, rms_r))

@@ -102,7 +102,12 @@ class Calibration:
         meta = {"source": self.source, "created": self.created,
                 "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"}
         for name, value in self.delays.items():
-            meta[f"{name}_ms"] = value * 1e3
+            if name.startswith("delay_slope"):
+                meta[f"{name}_ms_per_mpa"] = value * 1e3 * 1e6
+            elif name == "delay_pressure":
+                meta["delay_pressure_mpa"] = value / 1e6
+            else:
+                meta[f"{name}_ms"] = value * 1e3
         doc = {"calibration": meta, "model": rows}
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 
@@ -139,4 +144,10 @@ class Calibration:
         meta = doc.get("calibration", {})
         names = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
         delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in names if f"{n}_ms" in meta}
+        for n in names:
+            slope = n.replace("delay_", "delay_slope_")
+            if f"{slope}_ms_per_mpa" in meta:
+                delays[slope] = float(meta[f"{slope}_ms_per_mpa"]) / 1e9
+        if "delay_pressure_mpa" in meta:
+            delays["delay_pressure"] = float(meta["delay_pressure_mpa"]) * 1e6
         return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays)

@@ -58,7 +58,9 @@ class EstimatorSettings:
       the valve's dead time plus half its travel (the presets' 20 + 30/2 and 20 + 40/2 ms);
       ``delay_on_retract``, ``delay_off_retract`` the same for retraction (default: as
       extension). Identify them from data (``calibration.delays``): the hoses and, retracting,
-      the check valve's pilot add to the valve's own times.
+      the check valve's pilot add to the valve's own times; ``delay_slope_*`` [s/Pa] let each
+      drift linearly with the supply pressure (the hold level before the move) around
+      ``delay_pressure``, for a closing valve throttles the flow later at a higher pressure.
     """
 
     sigma_rel: float = 0.01
@@ -74,6 +76,11 @@ class EstimatorSettings:
     delay_off: float = 0.040
     delay_on_retract: float | None = None
     delay_off_retract: float | None = None
+    delay_slope_on: float = 0.0  # s/Pa: each delay's change with the supply pressure ...
+    delay_slope_off: float = 0.0
+    delay_slope_on_retract: float = 0.0
+    delay_slope_off_retract: float = 0.0
+    delay_pressure: float = 20e6  # Pa: ... around this hold pressure
 
 
 class StrokeEstimator:
@@ -121,6 +128,11 @@ class StrokeEstimator:
         self.prm[:, EK.DELAY_OFF_E] = st.delay_off
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
+        self.prm[:, EK.SLOPE_ON_E] = st.delay_slope_on
+        self.prm[:, EK.SLOPE_OFF_E] = st.delay_slope_off
+        self.prm[:, EK.SLOPE_ON_R] = st.delay_slope_on_retract
+        self.prm[:, EK.SLOPE_OFF_R] = st.delay_slope_off_retract
+        self.prm[:, EK.DELAY_P_REF] = st.delay_pressure
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))

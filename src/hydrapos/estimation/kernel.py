@@ -15,8 +15,8 @@ from numba import njit
 # parameter columns
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
- DELAY_OFF_R) = range(24)
-N_PARAM = 24
+ DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF) = range(29)
+N_PARAM = 29
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE) = range(16)
@@ -59,7 +59,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
         stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
         tau_f, tau_d, frac, min_drop = pr[TAU_F], pr[TAU_D], pr[STOP_FRAC], pr[STOP_MIN_DROP]
         min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
-        on_e, off_e, on_r, off_r = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+        on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+        s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
+        p_ref = pr[DELAY_P_REF]
         st = state[j]
         x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
         d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
@@ -76,6 +78,13 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
             if raw != cmd_raw:
                 cmd_raw = raw
                 t_change = t
+            # the delays drift with the supply pressure (the hold level before the move): at a
+            # higher pressure a closing valve throttles the flow later
+            dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
+            on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
+            off_e = max(off_e0 + s_off_e * dp_ref, 0.0)
+            on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
+            off_r = max(off_r0 + s_off_r * dp_ref, 0.0)
             c_new = c
             if raw != c:
                 if c == 0.0:

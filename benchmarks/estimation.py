@@ -31,9 +31,9 @@ import numpy as np
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.model import FlowModel
 from hydrapos.calibration.points import calibrate_points
+from hydrapos.calibration.strokes import points_from_logs
 from hydrapos.estimation import StrokeEstimator
-from hydrapos.experiments.paper import bench_sweep_runs, steady_points
-from hydrapos.io.tables import Log, Points
+from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
 from hydrapos.physics.series import series_k
 from hydrapos.physics.steady import k_extension, k_retraction
@@ -58,17 +58,11 @@ def plain_models(circuit):
 
 
 def calibrate(circuit):
-    rows = []
-    for _, _, c, r in bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0)):
-        rows += steady_points(r, c, "DN20")
-    pts = Points("sim", np.array([r["pipe"] for r in rows]), np.array([r["direction"] for r in rows]),
-                 np.array([r["p_in_mpa"] for r in rows]) * 1e6, np.array([r["p_out_mpa"] for r in rows]) * 1e6,
-                 np.array([r["flow_lpm"] for r in rows]) / 60000, np.zeros(len(rows)))
+    runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
+    pts = points_from_logs([r.as_log() for _, _, _, r in runs], circuit, "DN20")
     cal = calibrate_points(pts, circuit).calibration
-    logs = []
-    for p, seed in ((10e6, 9), (28e6, 8)):
-        train = Plant(circuit, supply_pressure=p, seed=seed).run(MOVES)[0]
-        logs.append(Log(Path(f"train-{p / 1e6:g}"), train.time, train.valve_cmd, dict(train.measured)))
+    logs = [Plant(circuit, supply_pressure=p, seed=seed).run(MOVES)[0].as_log(f"train-{p / 1e6:g}")
+            for p, seed in ((10e6, 9), (28e6, 8))]
     tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
     return cal, tuned
 

@@ -7,8 +7,8 @@ from hydrapos.calibration.model import FlowModel
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.errors import HydraposError
 from hydrapos.estimation import FLAGS, StrokeEstimator
-from hydrapos.experiments.paper import bench_sweep_runs, steady_points
-from hydrapos.io.tables import Points
+from hydrapos.calibration.strokes import points_from_logs
+from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.sim.plant import Plant, Step
 
 
@@ -16,13 +16,8 @@ from hydrapos.sim.plant import Plant, Step
 def calibration(dn20):
     """Calibrated on full strokes at four pressures (seeds 33...), evaluated below on
     other seeds, other pressures and partial strokes."""
-    rows = []
-    for name, p, c, r in bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0)):
-        rows += steady_points(r, c, "DN20")
-    pts = Points("sim", np.array([r["pipe"] for r in rows]), np.array([r["direction"] for r in rows]),
-                 np.array([r["p_in_mpa"] for r in rows]) * 1e6, np.array([r["p_out_mpa"] for r in rows]) * 1e6,
-                 np.array([r["flow_lpm"] for r in rows]) / 60000, np.zeros(len(rows)))
-    return calibrate_points(pts, dn20).calibration
+    runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
+    return calibrate_points(points_from_logs([r.as_log() for *_, r in runs], dn20, "DN20"), dn20).calibration
 
 
 SCHEDULE = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),

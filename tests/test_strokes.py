@@ -1,15 +1,11 @@
 """Calibration from logs: steady strokes with a displacement sensor (Eq. 31), and
 self-calibration from full strokes without one."""
 
-from pathlib import Path
-
-import numpy as np
 import pytest
 
 from hydrapos.calibration.model import CalibrationError
 from hydrapos.calibration.strokes import full_strokes, points_from_logs, self_calibrate
 from hydrapos.cli import main
-from hydrapos.io.tables import Log
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
@@ -23,8 +19,7 @@ def runs(dn20):
 
 
 def _log(r, with_x):
-    channels = {k: v for k, v in r.measured.items() if with_x or k != "x"}
-    return Log(Path(f"sim-{r.supply_pressure if hasattr(r, 'supply_pressure') else ''}"), r.time, r.valve_cmd, channels)
+    return r.as_log("sim", displacement=with_x)
 
 
 def test_full_strokes_are_found_from_pressure_alone(runs):

@@ -211,10 +211,8 @@ def steady_points(r: SimResult, circuit: Circuit, pipe: str) -> list[dict]:
     method of :func:`hydrapos.calibration.strokes.points_from_logs` (Eq. 31 on the
     displacement sensor)."""
     from hydrapos.calibration.strokes import points_from_logs
-    from hydrapos.io.tables import Log
 
-    log = Log(Path(pipe), r.time, r.valve_cmd, dict(r.measured))
-    pts = points_from_logs([log], circuit, pipe)
+    pts = points_from_logs([r.as_log(pipe)], circuit, pipe)
     return [{"pipe": pipe, "direction": str(pts.direction[i]), "p_in_mpa": float(from_si(pts.p_in[i], "mpa")),
              "p_out_mpa": float(from_si(pts.p_out[i], "mpa")), "flow_lpm": float(from_si(pts.flow[i], "lpm")),
              "load_kn": float(from_si(r.true["f_ext"][0], "kn"))} for i in range(len(pts))]

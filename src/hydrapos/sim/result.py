@@ -80,6 +80,16 @@ class SimResult:
     def __len__(self) -> int:
         return len(self.time)
 
+    def as_log(self, name: str = "simulated", displacement: bool = True):
+        """The run as the estimator and calibration see a log (:class:`hydrapos.io.tables.Log`),
+        with the sensor channels (without ``x`` unless ``displacement``) and the truth apart."""
+        from pathlib import Path as _Path
+
+        from hydrapos.io.tables import Log
+
+        channels = {k: v for k, v in self.measured.items() if displacement or k != "x"}
+        return Log(_Path(name), self.time, self.valve_cmd, channels, dict(self.true), dict(self.metadata))
+
     def to_dataframe(self, truth: bool = True):
         """The log as a pandas DataFrame in engineering units (DATA.md §1), with the true
         signals as ``true_*`` columns unless ``truth`` is False."""

@@ -1,8 +1,8 @@
 """The compiled kernel of the time-domain plant (numba, no per-step Python).
 
 Method: backward (implicit) Euler on the 16 states of :mod:`hydrapos.sim.layout`, each
-step solved by Newton's method with the exact analytic Jacobian and a dense 16×16 LU
-with partial pivoting. Why: the circuit is stiff — small valve galleries between large
+step solved by a modified Newton method: the exact analytic Jacobian, factorised by a
+sparse-aware LU with partial pivoting and kept across steps while it converges fast. Why: the circuit is stiff — small valve galleries between large
 hose volumes, orifices whose conductance grows without bound near zero drop, end stops
 and friction near zero speed — and backward Euler is L-stable, so a 0.5 ms step (the
 2 kHz sample period) stays stable whatever the volumes, where an explicit method would
@@ -12,7 +12,8 @@ exactly: what flows in minus what flows out equals the change of content, to the
 tolerance. See ``docs/simulator.md``.
 
 Return codes (``err[i, 0]``): 0 ok, 1 a state became NaN or infinite, 2 Newton did not
-converge even on a quarter step; ``err[i, 1]`` names the state, ``err_t[i]`` the time.
+converge, not even as full Newton on quarter steps; ``err[i, 1]`` names the state,
+``err_t[i]`` the time.
 """
 
 from __future__ import annotations

@@ -11,3 +11,17 @@ class ParameterError(HydraposError, ValueError):
 
 class OperatingPointError(HydraposError, ValueError):
     """The requested operating point cannot exist (e.g. the pressure cannot move the load)."""
+
+
+def read_toml(path, error: type[HydraposError], what: str) -> dict:
+    """A TOML file as a table; an unreadable or invalid file is one ``error`` line naming it."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise error(f"{path}: cannot read {what} ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{path}: not valid TOML: {e}") from None

@@ -14,14 +14,13 @@ than Q², so a circuit with long hoses sits a little above n = 1/2.
 from __future__ import annotations
 
 import datetime as _dt
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import tomli_w
 
-from hydrapos.errors import HydraposError
+from hydrapos.errors import HydraposError, read_toml
 
 
 class CalibrationError(HydraposError, ValueError):
@@ -114,12 +113,7 @@ class Calibration:
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as e:
-            raise CalibrationError(f"{path}: cannot read calibration ({e.strerror})") from None
-        except tomllib.TOMLDecodeError as e:
-            raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+        doc = read_toml(path, CalibrationError, "calibration")
         models = {}
         for i, row in enumerate(doc.get("model", []), start=1):
             try:

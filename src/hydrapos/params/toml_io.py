@@ -7,12 +7,11 @@ from (``"cylinder.bore_mm" = "Table 1: D"`` or ``"assumption: ..."``).
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import tomli_w
 
-from hydrapos.errors import ParameterError
+from hydrapos.errors import ParameterError, read_toml
 from hydrapos.params.circuit import Circuit
 
 PRESETS_DIR = Path(__file__).with_name("presets")
@@ -34,14 +33,7 @@ def preset_path(name: str) -> Path:
 def load_circuit(path: str | Path) -> Circuit:
     """Read a circuit parameter file; every error names the file and the field."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ParameterError(f"{path}: cannot read parameter file ({e.strerror})") from None
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ParameterError(f"{path}: not valid TOML: {e}") from None
+    table = read_toml(path, ParameterError, "parameter file")
     try:
         circuit = Circuit.from_table(table, "circuit")
     except ParameterError as e:

@@ -31,12 +31,11 @@ Every error names the file and the field, in one line.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hydrapos.errors import HydraposError
+from hydrapos.errors import HydraposError, read_toml
 from hydrapos.params import Circuit, load_circuit, load_preset
 from hydrapos.sim.model import SolverSettings
 from hydrapos.sim.plant import COMMANDS, Plant, Step
@@ -94,13 +93,7 @@ def _unknown(where: str, table: dict, known: set[str]) -> None:
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise ScenarioError(f"{path}: cannot read scenario ({e.strerror})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
-    return parse_scenario(raw, path)
+    return parse_scenario(read_toml(path, ScenarioError, "scenario"), path)
 
 
 def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:

@@ -60,7 +60,7 @@ class EstimatorSettings:
       extension). Identify them from data (``calibration.delays``): the hoses and, retracting,
       the check valve's pilot add to the valve's own times; ``delay_slope_*`` [s/Pa] let each
       drift linearly with the supply pressure (the hold level before the move) around
-      ``delay_pressure``, for a closing valve throttles the flow later at a higher pressure.
+      ``delay_pressure``, as identified from logs at several pressures.
     """
 
     sigma_rel: float = 0.01

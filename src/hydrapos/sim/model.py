@@ -31,8 +31,10 @@ class SolverSettings:
       its conductance stays finite at zero drop; it changes a flow by < 0.02 % at 0.2 MPa.
     - ``friction_velocity`` 0.1 mm/s: the friction force's tanh regularisation; below it a
       force under static friction creeps at most at this speed.
-    - ``stop_stiffness`` 1e10 N/m and ``stop_damping_ratio`` 0.7: the end stops as a stiff
-      one-sided spring-damper (0.08 mm penetration at 31.5 MPa on the piston).
+    - ``stop_stiffness`` 1e10 N/m: the end stops as a stiff one-sided spring (0.08 mm
+      penetration at 31.5 MPa on the piston); ``stop_damping_ratio`` 0: no damper, backward
+      Euler's own damping takes the bounce (a damper that engages within one step's travel
+      made Newton cycle at contact).
     - ``min_gas_fraction`` 1e-6: dissolved gas that keeps absolute pressure above zero, as
       vapour would, even with no entrained air.
     - ``inertance`` True: fluid inertia ρl/A in the four pipes (water hammer, the ringing

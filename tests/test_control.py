@@ -1,0 +1,105 @@
+"""Closed-loop position control: each strategy reaches its target on fixed conditions, and
+every fault ends with the valve off within one control period."""
+
+import numpy as np
+import pytest
+
+from hydrapos.calibration.delays import identify_delays
+from hydrapos.calibration.points import calibrate_points
+from hydrapos.calibration.strokes import points_from_logs
+from hydrapos.control import PressureBased, SensorFeedback, TimeBased, run_move
+from hydrapos.experiments.paper import bench_sweep_runs
+from hydrapos.physics.operating_point import solve
+from hydrapos.sim.plant import Plant, Step
+
+
+@pytest.fixture(scope="module")
+def tuned(dn20):
+    runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
+    cal = calibrate_points(points_from_logs([r.as_log() for *_, r in runs], dn20, "DN20"), dn20).calibration
+    train = Plant(dn20, supply_pressure=18e6, seed=9).run(
+        [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
+         Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)])[0]
+    return identify_delays([train.as_log()], cal, 0.9, "DN20")[0]
+
+
+def _time_based(dn20):
+    """Today's practice: speeds measured once, at 20 MPa."""
+    v_e = float(solve(dn20, "extend", 19e6, 0.05e6).speed)
+    v_r = float(solve(dn20, "retract", 19.5e6, 0.05e6).speed)
+    return TimeBased(0.9, v_e, v_r)
+
+
+@pytest.mark.parametrize("supply_mpa", [12.0, 30.0])
+def test_pressure_based_beats_time_based_away_from_its_calibration(dn20, tuned, supply_mpa):
+    """0 -> 400 mm at pressures other than the time-based controller's 20 MPa."""
+    pressure = run_move(Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=2),
+                        PressureBased(tuned, 0.9, pipe="DN20"), 0.4)
+    timed = run_move(Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=2), _time_based(dn20), 0.4)
+    assert pressure.status == "done" and abs(pressure.error) < 9e-3  # 1 % of the stroke
+    assert abs(timed.error) > 5 * abs(pressure.error)
+
+
+def test_sensor_feedback_reaches_its_target(dn20):
+    r = run_move(Plant(dn20, supply_pressure=20e6, seed=3), SensorFeedback(0.9, run_on_time=0.1), 0.5)
+    assert r.status == "done" and abs(r.error) < 5e-3 and r.switchings == 1
+
+
+def test_retracting_move(dn20, tuned):
+    plant = Plant(dn20, supply_pressure=25e6, x0=0.7, seed=4)
+    r = run_move(plant, PressureBased(tuned, 0.9, pipe="DN20"), 0.3)
+    assert r.status == "done" and abs(r.error) < 9e-3
+
+
+def test_time_based_by_hand():
+    # 0.3 m at 0.15 m/s: the valve on for 2.0 s
+    c = TimeBased(0.9, 0.15, 0.1)
+    c.start(0.3, 0.0, t0=0.0)
+    assert c.command(1.999, 1, {"p_in": 20e6}) == 1
+    assert c.command(2.0, 1, {"p_in": 20e6}) == 0 and c.status == "done"
+
+
+class _Faulty(Plant):
+    """A plant whose sensors fail at ``t_fault``: ``kind`` is dropout, frozen, spike or collapse."""
+
+    def __init__(self, *a, kind="dropout", t_fault=1.0, **kw):
+        super().__init__(*a, **kw)
+        self.kind, self.t_fault, self._held = kind, t_fault, None
+
+    def step(self, command, external_force=None):
+        r = super().step(command, external_force)
+        if r.time[0] >= self.t_fault:
+            m = r.measured
+            if self.kind == "dropout":
+                m["p_in"] = np.array([np.nan])
+            elif self.kind == "frozen":
+                self._held = m["p_in"].copy() if self._held is None else self._held
+                m["p_in"] = self._held.copy()
+            elif self.kind == "spike":
+                m["p_in"] = np.array([55e6])
+        return r
+
+
+@pytest.mark.parametrize("kind", ["dropout", "frozen", "spike"])
+def test_a_sensor_fault_turns_the_valve_off_within_one_period(dn20, tuned, kind):
+    plant = _Faulty(dn20, supply_pressure=20e6, seed=5, kind=kind, t_fault=1.0)
+    r = run_move(plant, PressureBased(tuned, 0.9, pipe="DN20"), 0.8, settle=0.3)
+    assert r.status == "fault" and r.fault
+    first_bad = np.searchsorted(r.time, 1.0)
+    frozen_delay = 50 if kind == "frozen" else 0  # a frozen signal shows after 25 ms
+    assert np.all(r.command[first_bad + frozen_delay + 1:] == 0)
+    assert r.final < 0.9 - 0.05  # short of the stop
+
+
+def test_supply_collapsing_mid_move_stops_at_the_maximum_on_time(dn20, tuned):
+    """With the supply gone the piston stalls short of its target: the move's on-time limit
+    switches the valve off and reports it."""
+    plant = Plant(dn20, supply_pressure=20e6, seed=6)
+    plant.run([Step(0, 0.5)])
+    ctl = PressureBased(tuned, 0.9, pipe="DN20", max_on_time=1.5)
+    from hydrapos.sim import layout as L
+
+    plant.prm[0, L.P_Q_PUMP] = 20.0 / 60000  # the pump delivers 20 L/min only
+    r = run_move(plant, ctl, 0.8, settle=0.2)
+    assert r.status == "fault" and "maximum on-time" in r.fault
+    assert r.final < 0.8

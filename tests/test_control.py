@@ -103,3 +103,23 @@ def test_supply_collapsing_mid_move_stops_at_the_maximum_on_time(dn20, tuned):
     r = run_move(plant, ctl, 0.8, settle=0.2)
     assert r.status == "fault" and "maximum on-time" in r.fault
     assert r.final < 0.8
+
+
+def test_compare_writes_the_documented_summary(dn20, tmp_path):
+    import json
+
+    from hydrapos.control.compare import Condition, compare
+
+    conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
+    summary = compare(dn20, "DN20", tmp_path, conditions=conds, workers=1)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk == summary
+    assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "sensor-feedback"}
+    for s in summary:
+        assert set(s) == {"strategy", "supply_mpa", "n_runs", "mean_error_mm", "p95_error_mm", "max_error_mm",
+                          "mean_time_s"}
+    pressure = [s for s in summary if s["strategy"] == "pressure-based"]
+    timed = [s for s in summary if s["strategy"] == "time-based"]
+    assert all(s["max_error_mm"] < 9.0 for s in pressure)
+    assert all(t["max_error_mm"] > p["max_error_mm"] for t, p in zip(timed, pressure))
+    assert (tmp_path / "runs.csv").exists() and (tmp_path / "error_vs_pressure.png").exists()

@@ -45,6 +45,17 @@ def test_sensor_feedback_reaches_its_target(dn20):
     assert r.status == "done" and abs(r.error) < 5e-3 and r.switchings == 1
 
 
+def test_a_load_changes_the_time_based_move_but_not_the_pressure_based_target(dn20, tuned):
+    """A 20 kN load pushing the rod in slows the extension: time-based falls short by more;
+    the pressure-based controller (whose model assumed no load) still stops near the target."""
+    runs = {load: run_move(Plant(dn20, supply_pressure=20e6, seed=7), _time_based(dn20), 0.4,
+                           external_force=load) for load in (0.0, 20e3)}
+    assert runs[20e3].final < runs[0.0].final - 5e-3
+    r = run_move(Plant(dn20, supply_pressure=20e6, seed=7), PressureBased(tuned, 0.9, pipe="DN20"), 0.4,
+                 external_force=20e3)
+    assert abs(r.error) < 18e-3
+
+
 def test_retracting_move(dn20, tuned):
     plant = Plant(dn20, supply_pressure=25e6, x0=0.7, seed=4)
     r = run_move(plant, PressureBased(tuned, 0.9, pipe="DN20"), 0.3)

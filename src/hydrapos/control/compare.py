@@ -87,7 +87,7 @@ def run_condition(args) -> list[dict]:
     for name, make in _strategies(circuit, cal, pipe).items():
         plant = Plant(circuit, supply_pressure=cond.supply_mpa * 1e6, x0=cond.x0_mm * 1e-3, seed=cond.seed)
         plant.run([Step(0, 0.5, external_force=cond.load_kn * 1e3)])  # at rest under its load
-        r = run_move(plant, make(), cond.target_mm * 1e-3)
+        r = run_move(plant, make(), cond.target_mm * 1e-3, external_force=cond.load_kn * 1e3)
         rows.append({"strategy": name, **asdict(cond), "pipe": pipe, "final_mm": r.final * 1e3,
                      "error_mm": r.error * 1e3, "abs_error_mm": abs(r.error) * 1e3,
                      "error_pct_stroke": 100 * abs(r.error) / circuit.cylinder.stroke, "time_s": r.time_to_target,

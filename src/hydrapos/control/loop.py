@@ -29,13 +29,14 @@ class MoveResult:
 
 
 def run_move(plant: Plant, controller: Controller, target: float, settle: float = 1.0,
-             max_time: float = 60.0) -> MoveResult:
+             max_time: float = 60.0, external_force: float | None = None) -> MoveResult:
     """Drive circuit 0 of ``plant`` to ``target`` [m] from where it rests, then hold for
-    ``settle`` seconds and report where it stopped."""
+    ``settle`` seconds and report where it stopped. ``external_force`` [N] acts throughout
+    (+ pushes the rod in); default the circuit's load."""
     if plant.n != 1:
         raise ValueError("run_move drives a plant of one circuit")
     dt = plant.settings.sample_dt
-    readings = plant.step(0)  # one sample at rest: the first readings
+    readings = plant.step(0, external_force)  # one sample at rest: the first readings
     x0 = float(readings.true["x"][0])
     t_begin = float(readings.time[0])
     controller.start(target, x0, t_begin)
@@ -49,7 +50,7 @@ def run_move(plant: Plant, controller: Controller, target: float, settle: float 
         cmd = controller.command(t, cmd, measured)
         if controller.status != "moving" and t_off is None:
             t_off = t
-        readings = plant.step(cmd)
+        readings = plant.step(cmd, external_force)
         ts.append(float(readings.time[0]))
         xs.append(float(readings.true["x"][0]))
         cs.append(cmd)

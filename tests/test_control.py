@@ -121,7 +121,8 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
 
     from hydrapos.control.compare import Condition, compare
 
-    conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
+    # no load: an unknown load is what the estimator cannot see yet (see the README's table)
+    conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 0.0, 1)]
     summary = compare(dn20, "DN20", tmp_path, conditions=conds, workers=1)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary

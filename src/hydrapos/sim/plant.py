@@ -133,14 +133,13 @@ class Plant:
         self.stats = np.zeros((count, 3), dtype=np.int64)
         window = max(1, int(round(self.sensors.flow_response_time * self.settings.sample_rate)))
         self._flow_history = np.zeros((count, window - 1))  # the flowmeter's memory for step()
-        self._step_buffer = np.zeros((count, 1, L.N_OUT))
 
     @property
     def n(self) -> int:
         return len(self.circuits)
 
     def _kernel(self, cmd, dur, until, fext, n_steps, capacity):
-        out = np.zeros((self.n, capacity, L.N_OUT)) if capacity > 1 else self._step_buffer
+        out = np.zeros((self.n, capacity, L.N_OUT))
         n_out = np.zeros(self.n, dtype=np.int64)
         err = np.zeros((self.n, 2), dtype=np.int64)
         err_t = np.zeros(self.n)

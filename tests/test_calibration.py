@@ -71,6 +71,21 @@ def test_calibration_file_round_trip(tmp_path, dn20):
     assert m1.k == m0.k and m1.force == pytest.approx(m0.force) and m1.exponent == m0.exponent
     with pytest.raises(CalibrationError, match="no retract model"):
         back.model("DN20", "retract")
+    assert back.supply is None  # operating-point tables carry no supply pressure
+
+
+def test_supply_relation_round_trips_through_toml(tmp_path, dn20):
+    from dataclasses import replace
+
+    from hydrapos.calibration.supply import SupplyModel
+
+    path = _points_csv(tmp_path / "p.csv", TRUE, [5, 10, 15, 20, 25, 30], noise=0.002)
+    cal = replace(calibrate_points(read_points(path), dn20).calibration, supply=SupplyModel(1.5e8, 2e10, n_points=4, rms_error_pct=0.8))
+    cal.save(tmp_path / "cal.toml")
+    assert Calibration.load(tmp_path / "cal.toml").supply == cal.supply
+    (tmp_path / "bad.toml").write_text((tmp_path / "cal.toml").read_text().replace("a_si = ", "a_si = -"))
+    with pytest.raises(CalibrationError, match=r"\[supply\]: a and b must be >= 0"):
+        Calibration.load(tmp_path / "bad.toml")
 
 
 def test_calibrate_points_command_json_in_input_order(tmp_path, capsys):

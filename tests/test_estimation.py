@@ -184,3 +184,41 @@ def test_delays_from_logs_at_two_pressures_drift_with_pressure(dn20, calibration
         assert back.delays[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
     est = StrokeEstimator.from_calibration(back, 0.9, pipe="DN20")
     assert est.settings.delay_slope_on == pytest.approx(tuned.delays["delay_slope_on"])
+
+
+def test_load_observer_finds_an_unknown_load(dn20, calibration):
+    """A 30 kN load the calibration never saw, at 7 MPa: with the supply relation the observer
+    estimates it (within 6 kN after a long stroke; the prior pulls it toward 0 by about
+    the weight its Kalman gain gives: under 5 % here), and the stroke error falls well below
+    that of the model that assumes no load."""
+    from dataclasses import replace
+
+    from hydrapos.estimation import EstimatorSettings
+
+    load = 30e3
+    sched = [replace(s, external_force=load) for s in SCHEDULE]
+    r = Plant(dn20, supply_pressure=7e6, seed=78).run(sched)[0]
+    errors = {}
+    for observe in (False, True):
+        est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20",
+                                               settings=EstimatorSettings(observe_load=observe))
+        o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+        errors[observe] = np.abs(o["x"] - r.true["x"]).max()
+        if observe:
+            assert o["load"][-1] == pytest.approx(load, abs=6e3)
+        else:
+            assert np.all(o["load"] == 0.0)
+    assert errors[True] < 0.4 * errors[False]
+
+
+def test_supply_relation_inverts_exactly():
+    from hypothesis import given, strategies as st
+
+    from hydrapos.calibration.supply import SupplyModel
+
+    @given(st.floats(1e6, 1e9), st.floats(0.0, 1e11), st.floats(0.0, 0.02))
+    def check(a, b, q):
+        m = SupplyModel(a, b)
+        assert float(m.flow(m.drop(q))) == pytest.approx(q, rel=1e-9, abs=1e-15)
+
+    check()

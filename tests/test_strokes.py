@@ -78,3 +78,32 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
     import json
 
     assert len(json.loads(out)) == 9
+
+
+def _supply_truth(circuit, q):
+    """The supply relation of the simulated circuit by hand: the relief's linear override
+    (it passes the pump flow at p_set and closes override lower, so the cylinder's flow Q
+    lowers the pump pressure by override * Q / Q_pump) plus the supply line's friction and
+    joint losses (Eqs. 19-21)."""
+    from hydrapos.physics.pipes import pipe_dp
+
+    pump = circuit.pump
+    return pump.relief_override * q / pump.nominal_flow + float(pipe_dp(q, circuit.supply_line, circuit.fluid))
+
+
+def test_supply_relation_from_sensor_logs_and_from_full_strokes(dn20, runs):
+    """Both ways of fitting the load-independent supply relation against the circuit's own
+    (by hand above), at 100 and 250 L/min. From the displacement sensor within 3 % (measured
+    0.7-1.5 %); from full strokes within 6 % (measured 4.7-5.3 % high: over a stroke the
+    supply also fills the vented inlet hose to working pressure, ~1 % more volume, and the
+    flow window runs long; issue 4's open self-calibration bias)."""
+    from_points = points_from_logs([_log(r, True) for r in runs], dn20, "DN20")
+    from hydrapos.calibration.points import calibrate_points
+
+    fitted = calibrate_points(from_points, dn20).calibration.supply
+    self_cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
+    for model, tol in ((fitted, 0.03), (self_cal.supply, 0.06)):
+        for q_lpm in (100.0, 250.0):
+            q = q_lpm / 60000
+            assert float(model.drop(q)) == pytest.approx(_supply_truth(dn20, q), rel=tol), q_lpm
+            assert float(model.flow(model.drop(q))) == pytest.approx(q, rel=1e-12)

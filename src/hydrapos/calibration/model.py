@@ -16,11 +16,15 @@ from __future__ import annotations
 import datetime as _dt
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import tomli_w
 
 from hydrapos.errors import HydraposError, read_toml
+
+if TYPE_CHECKING:
+    from hydrapos.calibration.supply import SupplyModel
 
 
 class CalibrationError(HydraposError, ValueError):
@@ -73,6 +77,8 @@ class Calibration:
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     #: the valve's response identified by ``calibration.delays``: EstimatorSettings field -> s
     delays: dict[str, float] = field(default_factory=dict)
+    #: the load-independent supply relation (``calibration.supply``), where the data gave one
+    supply: SupplyModel | None = None
 
     def model(self, pipe: str | None, direction: str) -> FlowModel:
         pipes = sorted({p for p, _ in self.models})
@@ -108,6 +114,8 @@ class Calibration:
             else:
                 meta[f"{name}_ms"] = value * 1e3
         doc = {"calibration": meta, "model": rows}
+        if self.supply is not None:
+            doc["supply"] = self.supply.to_table()
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 
     @classmethod
@@ -144,4 +152,7 @@ class Calibration:
                 delays[slope] = float(meta[f"{slope}_ms_per_mpa"]) / 1e9
         if "delay_pressure_mpa" in meta:
             delays["delay_pressure"] = float(meta["delay_pressure_mpa"]) * 1e6
-        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays)
+        from hydrapos.calibration.supply import SupplyModel
+
+        supply = SupplyModel.from_table(doc["supply"], str(path)) if "supply" in doc else None
+        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply)

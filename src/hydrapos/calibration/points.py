@@ -15,6 +15,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.calibration.supply import describe_supply, fit_supply_points
 from hydrapos.io.tables import Points
 from hydrapos.params import Circuit
 
@@ -124,7 +125,10 @@ def calibrate_points(points: Points, circuit: Circuit) -> PointFit:
             "error_pct": float(100.0 * abs(fitted[i] - points.flow[i]) / points.flow[i]),  # Eq. (32)
             "loo_error_pct": float(100.0 * abs(loo[i])),
         })
-    return PointFit(Calibration(models, source=str(points.path)), rows)
+    supply = None
+    if points.supply_drop is not None and np.isfinite(points.supply_drop).sum() >= 2:
+        supply = fit_supply_points(points.supply_drop, points.flow)
+    return PointFit(Calibration(models, source=str(points.path), supply=supply), rows)
 
 
 def format_table(fit: PointFit) -> str:

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.calibration.supply import fit_supply_strokes
 from hydrapos.io.tables import Log, Points
 from hydrapos.params import Circuit
 from hydrapos.sim.sensors import moving_average
@@ -35,6 +36,7 @@ from hydrapos.sim.sensors import moving_average
 SETTLE = 0.3  # s after a command before the drop's level is read (valve transient, ringing)
 MEAN = 0.02  # s: running mean of p_in for the signature
 BELOW = 0.05  # s the drop must stay below half its level
+HOLD = 0.5  # s of hold before a move over which the supply pressure at rest is read
 
 
 def _moves(cmd: np.ndarray) -> list[tuple[int, int]]:
@@ -66,12 +68,22 @@ def points_from_logs(logs: list[Log], circuit: Circuit, pipe: str, window=(0.2, 
                 continue
             p_in = np.nanmean(log.channels["p_in"][seg][sel])
             p_out = np.nanmean(log.channels["p_out"][seg][sel])
-            rows.append((pipe, "extend" if cmd > 0 else "retract", p_in, p_out, abs(slope) * area))
+            rows.append((pipe, "extend" if cmd > 0 else "retract", p_in, p_out, abs(slope) * area,
+                         _hold_level(log, a) - p_in))
     if not rows:
         raise CalibrationError("no steady stroke found in the logs (a move must cross 20-80 % of the stroke)")
     cols = list(zip(*rows))
     return Points("logs", np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.array(cols[3]),
-                  np.array(cols[4]), np.zeros(len(rows)))
+                  np.array(cols[4]), np.zeros(len(rows)), np.array(cols[5]))
+
+
+def _hold_level(log: Log, a: int) -> float:
+    """The supply pressure at rest before the move starting at sample ``a``: the mean p_in over
+    the last 0.5 s of the hold before it (NaN without such a hold)."""
+    hold = slice(max(0, a - int(HOLD * log.sample_rate)), a)
+    if a == 0 or not (log.valve_cmd[hold] == 0).all():
+        return np.nan
+    return float(np.nanmean(log.channels["p_in"][hold]))
 
 
 @dataclass(frozen=True)
@@ -85,6 +97,7 @@ class FullStroke:
     p_in: np.ndarray
     p_out: np.ndarray
     dt: np.ndarray
+    p_hold: float  # the supply pressure at rest before the move
 
 
 LEVEL = 0.5  # s over which the drop's level is read, after SETTLE
@@ -133,7 +146,7 @@ def full_strokes(log: Log) -> list[FullStroke]:
             seg = slice(start, stop)
             dt = np.diff(time[start - 1:stop])
             out.append(FullStroke(str(log.path), "extend" if direction > 0 else "retract", start, stop,
-                                  p_in[seg], p_out[seg], dt))
+                                  p_in[seg], p_out[seg], dt, _hold_level(log, a)))
         last_stop = direction if window is not None else None
     return out
 
@@ -190,4 +203,6 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str,
         models[(pipe, direction)] = FlowModel(pipe, direction, "orifice", areas[0], areas[1], k, force, 0.5,
                                               k_sigma=float(np.nan_to_num(k_sig)),
                                               force_sigma=float(np.nan_to_num(f_sig)), n_points=len(own))
-    return Calibration(models, source="self-calibration from full strokes"), strokes
+    volumes = [cyl.stroke * models[(pipe, s.direction)].area_in for s in strokes]
+    supply = fit_supply_strokes(strokes, volumes) if len(strokes) >= 2 else None
+    return Calibration(models, source="self-calibration from full strokes", supply=supply), strokes

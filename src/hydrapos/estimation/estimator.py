@@ -6,7 +6,9 @@ estimate at every sample; :meth:`StrokeEstimator.run_log` does a whole log in on
 
 What it does at each sample (``estimation/kernel.py``):
 
-- flow from the calibrated model of the commanded direction (Eqs. 15 and 27);
+- flow from the calibrated model of the commanded direction (Eqs. 15 and 27), with the load
+  estimated as the move goes from the supply relation (``calibration/supply.py``) where the
+  calibration has one;
 - stroke by integrating flow over area (Eq. 18), clamped to [0, stroke];
 - uncertainty ±σ growing by ``sigma_rel`` × |Δx| (a flow model's error is mostly bias, so
   it accumulates linearly), and at 100 % of |Δx| through a dropout;
@@ -60,7 +62,23 @@ class EstimatorSettings:
       extension). Identify them from data (``calibration.delays``): the hoses and, retracting,
       the check valve's pilot add to the valve's own times; ``delay_slope_*`` [s/Pa] let each
       drift linearly with the supply pressure (the hold level before the move) around
-      ``delay_pressure``, as identified from logs at several pressures.
+      ``delay_pressure``, as identified from logs at several pressures;
+    - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
+      With it and ``observe_load`` (off by default: measured, it halves the error under an
+      unknown 15-30 kN load and doubles it without one; see the README) a load observer runs: where a move is steady (``load_min_time`` 0.5 s past its
+      start, when the supply line's ringing after the opening has died down to 1 % of the flow,
+      the supply drop above ``load_fraction`` 0.6 of its peak, so not running into a stop) the
+      load is corrected, at time constant ``load_tau`` 0.5 s (eight periods of the lines'
+      ringing), toward the load at which the cylinder model's flow equals the supply
+      relation's, shrunk toward no load as a Kalman gain weighs the two: the prior spread of
+      loads ``load_sigma`` 15 kN (an assumption: a support's loads within ±30 kN) against
+      what the supply relation's error ``supply_error`` (its fit's rms, at least 0.3 %) does to
+      the load, supply_error·drive/n — small at 5 MPa, large at 30 MPa, where a load matters
+      less to the flow. Bounded by ``load_max`` 300 kN, carried from move to move (a
+      support's load changes slowly);
+    - ``tau_hold`` 0.5 s: the mean of the supply pressure at rest (0.1 MPa noise falls to
+      0.002 MPa, 0.5 % of the smallest supply drop of the DN20 preset), read from
+      ``hold_settle`` 0.2 s after the valve closed (past the water hammer).
     """
 
     sigma_rel: float = 0.01
@@ -81,6 +99,17 @@ class EstimatorSettings:
     delay_slope_on_retract: float = 0.0
     delay_slope_off_retract: float = 0.0
     delay_pressure: float = 20e6  # Pa: ... around this hold pressure
+    supply_a: float = 0.0  # the supply relation d = a·Q + b·Q·|Q| (calibration.supply); 0, 0: no observer
+    supply_b: float = 0.0
+    observe_load: bool = False
+    load_tau: float = 0.5
+    load_max: float = 300e3
+    load_fraction: float = 0.6
+    load_min_time: float = 0.5
+    load_sigma: float = 15e3
+    supply_error: float = 0.01
+    tau_hold: float = 0.5
+    hold_settle: float = 0.2
 
 
 class StrokeEstimator:
@@ -133,6 +162,16 @@ class StrokeEstimator:
         self.prm[:, EK.SLOPE_ON_R] = st.delay_slope_on_retract
         self.prm[:, EK.SLOPE_OFF_R] = st.delay_slope_off_retract
         self.prm[:, EK.DELAY_P_REF] = st.delay_pressure
+        self.prm[:, EK.SUP_A] = st.supply_a
+        self.prm[:, EK.SUP_B] = st.supply_b
+        self.prm[:, EK.LOAD_TAU] = st.load_tau if st.observe_load else 0.0
+        self.prm[:, EK.LOAD_MAX] = st.load_max
+        self.prm[:, EK.LOAD_FRAC] = st.load_fraction
+        self.prm[:, EK.LOAD_MIN_TIME] = st.load_min_time
+        self.prm[:, EK.LOAD_SIGMA] = st.load_sigma
+        self.prm[:, EK.SUP_ERR] = st.supply_error
+        self.prm[:, EK.TAU_HOLD] = st.tau_hold
+        self.prm[:, EK.HOLD_SETTLE] = st.hold_settle
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
@@ -151,13 +190,18 @@ class StrokeEstimator:
             settings = replace(settings, sigma_rel=max(sigma, 1e-3))
         if calibration.delays:
             settings = replace(settings, **calibration.delays)
+        if calibration.supply is not None:
+            sup = calibration.supply
+            err = sup.rms_error_pct / 100.0 if np.isfinite(sup.rms_error_pct) else settings.supply_error
+            settings = replace(settings, supply_a=sup.a, supply_b=sup.b, supply_error=max(err, 0.003))
         return cls(ext, ret, stroke, settings=settings, **kw)
 
     def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
         """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N).
 
-        Returns ``x`` [m], ``sigma`` [m], ``flow`` [m³/s] and ``flags`` (bits of :data:`FLAGS`),
-        each shaped like ``p_in``. Non-increasing time is an error naming the sample.
+        Returns ``x`` [m], ``sigma`` [m], ``flow`` [m³/s], ``load`` [N] (the observer's estimate,
+        + pushes the rod in) and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
+        Non-increasing time is an error naming the sample.
         """
         time = np.asarray(time, dtype=float)
         one = np.ndim(p_in) == 1
@@ -169,10 +213,11 @@ class StrokeEstimator:
         cmd, pin, pout = cylinder_major(valve_cmd), cylinder_major(p_in), cylinder_major(p_out)
         if pin.shape[0] != self.n or cmd.shape[0] != self.n:
             raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[0]}")
-        out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow")}
+        out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow", "load")}
         flags = np.zeros(pin.shape, dtype=np.int64)
         before = self.state[0, EK.T_LAST]
-        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], flags)
+        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
+                     flags)
         if bad >= 0:
             prev = time[bad - 1] if bad > 0 else before
             raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not "

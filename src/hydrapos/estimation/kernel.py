@@ -1,9 +1,9 @@
 """The compiled loop of the stroke estimator: N cylinders, samples in time order.
 
 Per sample and cylinder: the flow model of the commanded direction (Eqs. 15 and 27 as
-calibrated), the stroke by integrating flow over area (Eq. 18), clamped to [0, stroke];
-an uncertainty that grows with the integrated flow; a stop detector on the inlet pressure;
-fault flags. The state is carried between calls, so a log can be fed in chunks.
+calibrated, with the estimated load), the stroke by integrating flow over area (Eq. 18),
+clamped to [0, stroke]; an uncertainty that grows with the integrated flow; a stop detector
+on the inlet pressure; a load observer on the supply relation; fault flags. The state is carried between calls, so a log can be fed in chunks.
 """
 
 from __future__ import annotations
@@ -15,18 +15,20 @@ from numba import njit
 # parameter columns
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
- DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF) = range(29)
-N_PARAM = 29
+ DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, LOAD_TAU, LOAD_MAX,
+ TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR) = range(39)
+N_PARAM = 39
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
- CMD_RAW, T_CHANGE) = range(16)
-N_STATE = 16
+ CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP) = range(20)
+N_STATE = 20
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
 AT_A_STOP = 4  # resting at a stop since it was detected
 STALLED = 8  # flow stopped far from any stop (a stall or a load): not re-zeroed
 NO_HOLD_REFERENCE = 16  # a move began without a hold before it: no stop detection
+SNAPSHOT = 0.1  # s: the load observer commits what it learnt this long after
 
 
 @njit(cache=True, inline="always")
@@ -38,7 +40,7 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out):
 
 
 @njit(cache=True, error_model="numpy")
-def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
+def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
     time does not increase. Arrays are cylinder-major, (N, M): each cylinder runs through its
     contiguous row with its state in locals."""
@@ -62,10 +64,15 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
         on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
         s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
         p_ref = pr[DELAY_P_REF]
+        sup_a, sup_b, load_tau, load_max = pr[SUP_A], pr[SUP_B], pr[LOAD_TAU], pr[LOAD_MAX]
+        tau_hold, hold_settle, load_frac, load_t0 = pr[TAU_HOLD], pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
+        load_sig, sup_err = pr[LOAD_SIGMA], pr[SUP_ERR]
+        observe = sup_a + sup_b > 0.0 and load_tau > 0.0
         st = state[j]
         x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
         d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
         have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
+        load, load_ok, load_snap, t_snap = st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP]
         for i in range(m):
             t = time[i]
             flag = 0
@@ -111,8 +118,10 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
                         p_filt = p_hold
             q = 0.0
             if c == 0.0:
-                if good and raw == 0.0:  # the supply pressure at rest: the stop detector's reference
-                    w = dt / (tau_d + dt) if have_hold > 0.0 else 1.0
+                # the supply pressure at rest, once the closing transient has passed: the
+                # reference of the stop detector and of the supply relation
+                if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
+                    w = dt / (tau_hold + dt) if have_hold > 0.0 else 1.0
                     p_hold += w * (pi - p_hold)
                     have_hold = 1.0
             elif at_stop > 0.0:
@@ -120,10 +129,11 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
             else:
                 t_move += dt
                 if good:
+                    # the load (+ pushes the rod in) opposes extension and helps retraction
                     if c > 0.0:
-                        q = _flow(k_e, f_e, n_e, ain_e, aout_e, pi, po)
+                        q = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po)
                     else:
-                        q = _flow(k_r, f_r, n_r, ain_r, aout_r, pi, po)
+                        q = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po)
                     q_last = q
                     # stop detector: the drop along the supply line (hold level - p_in) vanishes
                     p_filt += dt / (tau_f + dt) * (pi - p_filt)
@@ -133,12 +143,46 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
                         if t_move > min_time and d_slow > d_peak:
                             d_peak = d_slow
                         below = t_move > 2.0 * min_time and d < frac * d_peak
+                        # the load observer: where the move is steady (no command pending, past
+                        # the opening transient, the drop near its level so not reaching a stop)
+                        # the supply relation's flow corrects the load until the model agrees
+                        steady = raw == c and t_move > load_t0 and d >= load_frac * d_peak and d_slow >= load_frac * d_peak
+                        if observe and not steady:
+                            # what was learnt in the last 0.1-0.2 s may have seen a stop coming
+                            # (the drop falls only after the pressures surge): take it back
+                            load = load_ok
+                            load_snap = load_ok
+                            t_snap = 0.0
+                        if observe and q > 0.0 and steady:
+                            t_snap += dt
+                            if t_snap >= SNAPSHOT:  # commit with a lag of one to two snapshots
+                                load_ok = load_snap
+                                load_snap = load
+                                t_snap = 0.0
+                            drop = p_hold - pi
+                            q_s = 0.0
+                            if drop > 0.0:
+                                q_s = 2.0 * drop / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * drop))
+                            if c > 0.0:
+                                drive = ain_e * pi - aout_e * po - f_e - load
+                                gain = drive / (n_e * q)
+                            else:
+                                drive = ain_r * pi - aout_r * po - f_r + load
+                                gain = -drive / (n_r * q)
+                            # the load that makes the two agree, weighed against the prior (no
+                            # load, spread load_sig) as a Kalman gain would: the supply relation's
+                            # error sup_err moves the load by sup_err*drive/n, much at high pressure
+                            r = load_sig / abs(gain * q)  # load_sig * n / drive
+                            weight = r * r / (r * r + sup_err * sup_err)
+                            load += dt / (load_tau + dt) * (weight * (load + gain * (q - q_s)) - load)
+                            load = min(max(load, -load_max), load_max)
                         t_below = t_below + dt if below else 0.0
                         if d_peak > min_drop and t_below >= stop_hold:
                             target = stroke if c > 0.0 else 0.0
                             if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
                                 x = target
                                 sig = stop_sig
+                                load = load_ok
                                 at_stop = 1.0
                                 flag |= STOP_DETECTED
                                 q = 0.0
@@ -163,8 +207,10 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, flags_out):
             x_out[j, i] = x
             sig_out[j, i] = sig if sig < stroke else stroke
             q_out[j, i] = q
+            load_out[j, i] = load
             flags_out[j, i] = flag
         st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
         st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
+        st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP] = load, load_ok, load_snap, t_snap
     return -1

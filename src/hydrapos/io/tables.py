@@ -191,6 +191,8 @@ class Points:
     p_out: np.ndarray
     flow: np.ndarray
     load: np.ndarray
+    #: p_hold − p_in per point where known (from logs: the hold before each move), else None
+    supply_drop: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.flow)

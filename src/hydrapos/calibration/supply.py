@@ -1,0 +1,129 @@
+"""The supply relation: the drop from the supply pressure seen at rest to p_in, against the
+flow the cylinder draws — a second flow relation that does not depend on the load.
+
+While a cylinder moves, the inlet pressure falls below its hold level by
+
+    d = p_hold − p_in = a·Q + b·Q·|Q|,
+
+Q the flow into the filling chamber. The linear term is the pump's relief characteristic
+(the relief passes the pump flow the cylinder does not take, and its override makes the
+pressure fall in proportion to what the cylinder takes); the quadratic term is the supply
+line and the valve's P edge ahead of the sensor (turbulent). Both are the same for extension
+and retraction, and neither sees the load: the estimator uses this relation to estimate the
+load as a move goes (``estimation/kernel.py``).
+
+Assumptions, named: the supply pressure at rest just before a move is the one during it
+apart from what this cylinder draws (no other consumer on the line moves at the same time,
+the pump delivers more than the cylinder takes so its relief stays open); a cylinder that
+takes the whole pump flow collapses the supply and the relation no longer holds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from hydrapos.calibration.model import CalibrationError
+
+
+@dataclass(frozen=True)
+class SupplyModel:
+    """d = a·Q + b·Q·|Q| (SI: a in Pa·s/m³, b in Pa·s²/m⁶), with standard errors."""
+
+    a: float
+    b: float
+    a_sigma: float = 0.0
+    b_sigma: float = 0.0
+    n_points: int = 0
+    rms_error_pct: float = float("nan")
+
+    def drop(self, flow):
+        """Supply drop [Pa] at inflow ``flow`` [m³/s]."""
+        q = np.asarray(flow, dtype=float)
+        return self.a * q + self.b * q * np.abs(q)
+
+    def flow(self, drop):
+        """Inflow [m³/s] at supply drop ``drop`` [Pa] (0 for no drop)."""
+        d = np.maximum(np.asarray(drop, dtype=float), 0.0)
+        if self.b <= 0.0:
+            return d / self.a
+        return 2.0 * d / (self.a + np.sqrt(self.a * self.a + 4.0 * self.b * d))  # the root, written stably
+
+    def to_table(self) -> dict:
+        return {"form": "p_hold - p_in = a*Q + b*Q*|Q|, SI", "a_si": self.a, "b_si": self.b,
+                "a_sigma_si": self.a_sigma, "b_sigma_si": self.b_sigma, "n_points": self.n_points,
+                "rms_error_pct": self.rms_error_pct}
+
+    @classmethod
+    def from_table(cls, t: dict, where: str) -> "SupplyModel":
+        try:
+            m = cls(float(t["a_si"]), float(t["b_si"]), float(t.get("a_sigma_si", 0.0)),
+                    float(t.get("b_sigma_si", 0.0)), int(t.get("n_points", 0)),
+                    float(t.get("rms_error_pct", "nan")))
+        except KeyError as e:
+            raise CalibrationError(f"{where}: [supply]: missing field {e.args[0]!r}") from None
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"{where}: [supply]: {e}") from None
+        if not (m.a >= 0 and m.b >= 0 and m.a + m.b > 0):
+            raise CalibrationError(f"{where}: [supply]: a and b must be >= 0 and not both 0")
+        return m
+
+
+def describe_supply(m: SupplyModel) -> str:
+    """One line for people: the relation and its drop at two flows, in engineering units."""
+    at = ", ".join(f"{m.drop(q / 60000) / 1e6:.3f} MPa at {q:g} L/min" for q in (100.0, 300.0))
+    return (f"supply relation p_hold - p_in = a*Q + b*Q*|Q| from {m.n_points} moves: {at} "
+            f"(rms {m.rms_error_pct:.2f} %)")
+
+
+def _standard_errors(jac: np.ndarray, resid: np.ndarray) -> tuple[float, float]:
+    dof = len(resid) - 2
+    if dof <= 0:
+        return math.nan, math.nan
+    try:
+        cov = np.linalg.inv(jac.T @ jac) * float(resid @ resid) / dof
+    except np.linalg.LinAlgError:
+        return math.nan, math.nan
+    return float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
+
+
+def fit_supply_points(drop, flow) -> SupplyModel:
+    """Fit a, b (both >= 0) from steady (drop [Pa], inflow [m³/s]) pairs, least squares on the
+    drop relative to itself (every pressure weighs alike)."""
+    d, q = np.asarray(drop, dtype=float), np.asarray(flow, dtype=float)
+    ok = np.isfinite(d) & np.isfinite(q) & (q > 0) & (d > 0)
+    if ok.sum() < 2:
+        raise CalibrationError(f"the supply relation needs at least 2 moves with a supply drop, got {ok.sum()}")
+    d, q = d[ok], q[ok]
+    basis = np.column_stack([q, q * q]) / d[:, None]
+    res = least_squares(lambda th: basis @ th - 1.0, x0=np.linalg.lstsq(basis, np.ones(len(d)), rcond=None)[0].clip(0),
+                        bounds=([0.0, 0.0], [np.inf, np.inf]))
+    a, b = (float(v) for v in res.x)
+    sa, sb = _standard_errors(basis, res.fun)
+    return SupplyModel(a, b, sa, sb, int(ok.sum()), 100.0 * float(np.sqrt(np.mean(res.fun**2))))
+
+
+def fit_supply_strokes(strokes, volumes) -> SupplyModel:
+    """Fit a, b from full strokes (no displacement sensor): over each stroke the flow the
+    supply drop implies must add up to the stroke's known volume, ∫Q(p_hold − p_in)dt = V."""
+    strokes, volumes = list(strokes), np.asarray(volumes, dtype=float)
+    if len(strokes) < 2:
+        raise CalibrationError(f"the supply relation needs at least 2 full strokes, got {len(strokes)}")
+    drops = [np.maximum(s.p_hold - s.p_in, 0.0) for s in strokes]
+
+    def residual(theta):
+        m = SupplyModel(math.exp(theta[0]), math.exp(theta[1]))
+        return np.array([np.nansum(m.flow(d) * s.dt) for d, s in zip(drops, strokes)]) / volumes - 1.0
+
+    # a start from the mean level of each stroke: d = a·Q alone, then b alone
+    q_mean = volumes / np.array([s.dt.sum() for s in strokes])
+    d_mean = np.array([np.nanmedian(d) for d in drops])
+    a0 = float(np.median(d_mean / q_mean))
+    res = least_squares(residual, [math.log(0.5 * a0), math.log(0.5 * a0 / float(np.median(q_mean)))])
+    a, b = math.exp(res.x[0]), math.exp(res.x[1])
+    jac = res.jac / np.array([a, b])  # d/d(log a) -> d/da
+    sa, sb = _standard_errors(jac, res.fun)
+    return SupplyModel(a, b, sa, sb, len(strokes), 100.0 * float(np.sqrt(np.mean(res.fun**2))))

@@ -64,10 +64,13 @@ def test_retracting_move(dn20, tuned):
 
 def test_time_based_by_hand():
     # 0.3 m at 0.15 m/s: the valve on for 2.0 s
-    c = TimeBased(0.9, 0.15, 0.1)
-    c.start(0.3, 0.0, t0=0.0)
-    assert c.command(1.999, 1, {"p_in": 20e6}) == 1
-    assert c.command(2.0, 1, {"p_in": 20e6}) == 0 and c.status == "done"
+    # and 0.1 m back at 0.1 m/s: 1.0 s, for a second cylinder of the same controller
+    c = TimeBased(0.9, 0.15, 0.1, n=2)
+    c.start([0.3, 0.4], [0.0, 0.5], t0=0.0)
+    assert list(c.command(0.999, [1, -1], {"p_in": [20e6, 20e6]})) == [1, -1]
+    assert list(c.command(1.0, [1, -1], {"p_in": [20e6, 20e6]})) == [1, 0]
+    assert list(c.command(2.0, [1, 0], {"p_in": [20e6, 20e6]})) == [0, 0]
+    assert list(c.status) == ["done", "done"] and list(c.switchings) == [1, 1]
 
 
 class _Faulty(Plant):
@@ -121,12 +124,13 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
 
     from hydrapos.control.compare import Condition, compare
 
-    # no load: an unknown load is what the estimator cannot see yet (see the README's table)
+    # no load: an unknown load is what the plain pressure-based controller cannot see
     conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 0.0, 1)]
-    summary = compare(dn20, "DN20", tmp_path, conditions=conds, workers=1)
+    summary = compare({"paper-dn20": dn20}, tmp_path, conditions=conds, workers=1)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary
-    assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "sensor-feedback"}
+    assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "pressure + load observer",
+                                                 "sensor-feedback"}
     for s in summary:
         assert set(s) == {"strategy", "supply_mpa", "n_runs", "mean_error_mm", "p95_error_mm", "max_error_mm",
                           "mean_time_s"}
@@ -134,4 +138,5 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     timed = [s for s in summary if s["strategy"] == "time-based"]
     assert all(s["max_error_mm"] < 9.0 for s in pressure)
     assert all(t["max_error_mm"] > p["max_error_mm"] for t, p in zip(timed, pressure))
-    assert (tmp_path / "runs.csv").exists() and (tmp_path / "error_vs_pressure.png").exists()
+    for name in ("runs.csv", "bands.json", "error_vs_pressure.png", "error_distribution.png", "trajectory.png"):
+        assert (tmp_path / name).exists(), name

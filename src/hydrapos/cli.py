@@ -398,23 +398,33 @@ def _plot_estimate(df, path, title):
 
 @cli.command("compare")
 @circuit_options
-@click.option("--quick", is_flag=True, help="The reduced grid (about a minute on 2 cores).")
+@click.option("--quick", is_flag=True, help="The reduced grid: one circuit, 24 conditions (about a minute on 2 cores).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Folder for runs.csv, summary.json and the figure.")
+              help="Folder for runs.csv, summary.json, bands.json and the figures.")
 def compare_cmd(preset, params_file, quick, out_dir):
-    """Run time-based, pressure-based and sensor-feedback control over a grid of supply
-    pressures, loads and moves on the simulator; print the error per strategy and pressure."""
+    """Run time-based, pressure-based (with and without the load observer) and sensor-feedback
+    control over a grid of supply pressures, loads, moves, pipe layouts and valve response
+    times on the simulator; print the error per strategy and pressure. The full grid (without
+    --quick) runs DN10 and DN20 unless a circuit is given."""
     from hydrapos.control.compare import compare
 
-    circuit = pick_circuit(preset, params_file)
-    pipe = f"DN{circuit.pipe_c2.diameter * 1e3:.0f}"
-    summary = compare(circuit, pipe, out_dir, quick=quick)
-    click.echo(f"{'strategy':16s} {'supply':>7s} {'runs':>5s} {'mean':>8s} {'p95':>8s} {'max':>8s} {'time':>6s}")
-    click.echo(f"{'':16s} {'MPa':>7s} {'':>5s} {'mm':>8s} {'mm':>8s} {'mm':>8s} {'s':>6s}")
-    for s in summary:
-        click.echo(f"{s['strategy']:16s} {s['supply_mpa']:7.1f} {s['n_runs']:5d} {s['mean_error_mm']:8.1f} "
-                   f"{s['p95_error_mm']:8.1f} {s['max_error_mm']:8.1f} {s['mean_time_s']:6.2f}")
+    if quick or preset or params_file:
+        circuit = pick_circuit(preset, params_file)
+        circuits = {circuit.name: circuit}
+    else:
+        circuits = {name: load_preset(name) for name in ("paper-dn20", "paper-dn10")}
+    summary = compare(circuits, out_dir, quick=quick)
+    click.echo(format_summary(summary))
     click.echo(f"written to {out_dir}")
+
+
+def format_summary(summary: list[dict]) -> str:
+    lines = [f"{'strategy':26s} {'supply':>7s} {'runs':>5s} {'mean':>8s} {'p95':>8s} {'max':>8s} {'time':>6s}",
+             f"{'':26s} {'MPa':>7s} {'':>5s} {'mm':>8s} {'mm':>8s} {'mm':>8s} {'s':>6s}"]
+    for s in summary:
+        lines.append(f"{s['strategy']:26s} {s['supply_mpa']:7.1f} {s['n_runs']:5d} {s['mean_error_mm']:8.1f} "
+                     f"{s['p95_error_mm']:8.1f} {s['max_error_mm']:8.1f} {s['mean_time_s']:6.2f}")
+    return "\n".join(lines)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):

@@ -107,3 +107,32 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),
               "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
     return delays, float(max(rms_e, rms_r))
+
+
+def identify_run_on(logs: list[Log], min_move: float = 0.5) -> dict[int, float]:
+    """How long each direction runs on after the valve is switched off, from a displacement
+    sensor: for every move of at least ``min_move`` seconds that the valve ended (not a stop),
+    the distance travelled after the off command (to the mean position 0.3-0.5 s later) over
+    the speed just before it (a 10 ms line). Median per direction (+1, −1), in seconds — the
+    lead a sensor-feedback cut-off needs."""
+    found: dict[int, list[float]] = {1: [], -1: []}
+    for log in logs:
+        x, cmd, t = log.channels["x"], log.valve_cmd, log.time
+        rate = log.sample_rate
+        for i in np.flatnonzero((cmd[:-1] != 0) & (cmd[1:] == 0)) + 1:
+            d = int(cmd[i - 1])
+            begin = np.flatnonzero(cmd[:i] != d)
+            if (i - (begin[-1] + 1 if begin.size else 0)) < min_move * rate:
+                continue
+            fit = slice(i - int(0.01 * rate), i)
+            rest = slice(i + int(0.3 * rate), i + int(0.5 * rate))
+            if rest.stop > len(x) or (cmd[i:rest.stop] != 0).any():
+                continue
+            v = np.polyfit(t[fit], x[fit], 1)[0]
+            if v * d <= 0:
+                continue
+            found[d].append(float((np.nanmean(x[rest]) - x[i]) / v))
+    if not found[1] and not found[-1]:
+        raise CalibrationError("no move ended by the valve (not a stop) of at least "
+                               f"{min_move:g} s in the logs: the run-on cannot be identified")
+    return {d: float(np.median(v)) for d, v in found.items() if v}

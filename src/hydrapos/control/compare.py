@@ -1,16 +1,22 @@
 """Every strategy over a grid of conditions, on the simulator: how far each misses its target.
 
 The conditions vary what a face varies — supply pressure, load, where the move starts and
-ends, its direction — and none of them is the time-based controller's calibration (20 MPa,
-no load) except by chance. The pressure-based controller is calibrated once, on simulated
-bench operating points and one sensor log (``calibration.points``, ``calibration.delays``).
+ends, its direction, the pipe layout, the valve's response time — and none of them is the
+time-based controller's calibration (20 MPa, no load) except by chance. The pressure-based
+controllers are calibrated once per circuit (pipe layout and valve), on simulated bench
+logs with a displacement sensor at four pressures (flow models, the supply relation) and one
+sensor log at 18 MPa (the valve's delays; the sensor-feedback controller's run-on from the
+same log). No load is applied during calibration: every load in the grid is unknown to them.
 
-``--quick`` (what the tests and the demo run) is a reduced grid on the preset's pipe layout;
-the full grid adds loads, targets and seeds. Runs are spread over the machine's cores.
+``quick`` (what the demo and the tests run) is the preset's circuit, two moves and loads 0 and
+20 kN at six pressures; the full grid adds DN10, valve response times 30-150 ms, more moves,
+loads and seeds. Every strategy drives all cylinders of a group at once (one plant of N
+circuits, one controller of N cylinders), groups spread over the machine's cores.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
@@ -20,17 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.calibration.delays import identify_delays
+from hydrapos.calibration.delays import identify_delays, identify_run_on
 from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs
 from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
-from hydrapos.control.loop import run_move
+from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
+STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "sensor-feedback")
+TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
+            Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 
 
 @dataclass(frozen=True)
@@ -40,121 +49,250 @@ class Condition:
     target_mm: float
     load_kn: float
     seed: int
+    circuit: str = "paper-dn20"  # a name of the circuits compared
+    valve_ms: float = 0.0  # the valve's response (dead time + opening travel); 0: the circuit's own
 
 
-def grid(quick: bool) -> list[Condition]:
+def with_valve_response(circuit: Circuit, response: float) -> Circuit:
+    """The circuit with its directional valve's dead time and travel times scaled so that
+    dead time + opening time = ``response`` [s] (their ratios kept)."""
+    v = circuit.valve
+    f = response / (v.dead_time + v.opening_time)
+    valve = dataclasses.replace(v, dead_time=v.dead_time * f, opening_time=v.opening_time * f,
+                                closing_time=v.closing_time * f)
+    return dataclasses.replace(circuit, name=f"{circuit.name}-valve{response * 1e3:g}ms", valve=valve)
+
+
+def pipe_label(circuit: Circuit) -> str:
+    """The pipe layout's name in calibrations: DN of the connecting hoses."""
+    return f"DN{circuit.pipe_c2.diameter * 1e3:.0f}"
+
+
+def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:
     """The conditions: supply 5-31.5 MPa, targets 100-800 mm from other starts, both directions,
-    loads 0-30 kN (+ pushes the rod in), several seeds in the full grid."""
+    loads 0-30 kN (+ pushes the rod in). Quick: the first circuit, two moves, loads 0 and 20 kN;
+    full: every circuit, valve responses 30, 80 and 150 ms, five moves, four loads, two seeds."""
     pressures = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)
-    moves = [(0.0, 400.0), (800.0, 300.0)] if quick else [(0.0, 100.0), (0.0, 400.0), (100.0, 800.0),
-                                                          (800.0, 300.0), (600.0, 150.0)]
-    loads = (0.0, 20.0) if quick else (0.0, 10.0, 20.0, 30.0)
-    seeds = (1,) if quick else (1, 2, 3)
-    return [Condition(p, x0, t, load, s) for p, (x0, t), load, s in itertools.product(pressures, moves, loads, seeds)]
+    if quick:
+        moves, loads, seeds, names, valves = [(0.0, 400.0), (800.0, 300.0)], (0.0, 20.0), (1,), circuits[:1], (0.0,)
+    else:
+        moves = [(0.0, 100.0), (0.0, 400.0), (100.0, 800.0), (800.0, 300.0), (600.0, 150.0)]
+        loads, seeds, names, valves = (0.0, 10.0, 20.0, 30.0), (1, 2), circuits, (30.0, 80.0, 150.0)
+    return [Condition(p, x0, t, load, s, name, valve)
+            for name, valve, s, p, (x0, t), load in itertools.product(names, valves, seeds, pressures, moves, loads)]
 
 
-def calibrate_for(circuit: Circuit, pipe: str) -> Calibration:
-    """The pressure-based controller's calibration: bench operating points at four pressures,
-    then the valve's delays from one sensor log at 18 MPa."""
+@dataclass(frozen=True)
+class Tuning:
+    """What the controllers of one circuit are calibrated with."""
+
+    calibration: Calibration
+    speeds: tuple[float, float]  # time-based: extend, retract at REFERENCE_MPA [m/s]
+    run_on: dict[int, float]  # sensor feedback: identified run-on per direction [s]
+
+
+def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
+    """Bench logs with a displacement sensor at four pressures (flow models and the supply
+    relation), then one sensor log at 18 MPa (the valve's delays and the run-on)."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
 
     runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE)[0]
             for i, p in enumerate((5.0, 12.0, 20.0, 31.0))]
     cal = calibrate_points(points_from_logs([r.as_log() for r in runs], circuit, pipe), circuit).calibration
-    train = Plant(circuit, supply_pressure=18e6, seed=9).run(
-        [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
-         Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)])[0]
-    return identify_delays([train.as_log()], cal, circuit.cylinder.stroke, pipe)[0]
-
-
-def _strategies(circuit: Circuit, cal: Calibration, pipe: str):
-    stroke = circuit.cylinder.stroke
+    train = Plant(circuit, supply_pressure=18e6, seed=9).run(TRAINING)[0].as_log()
+    cal = identify_delays([train], cal, circuit.cylinder.stroke, pipe)[0]
     ref = REFERENCE_MPA * 1e6
-    v_e = float(solve(circuit, "extend", ref, 0.05e6).speed)
-    v_r = float(solve(circuit, "retract", ref, 0.05e6).speed)
-    run_on = cal.delays.get("delay_off", 0.04)
-    return {
-        "time-based": lambda: TimeBased(stroke, v_e, v_r),
-        "pressure-based": lambda: PressureBased(cal, stroke, pipe=pipe),
-        "sensor-feedback": lambda: SensorFeedback(stroke, run_on_time=run_on),
-    }
+    speeds = tuple(abs(float(solve(circuit, d, ref, 0.05e6).speed)) for d in ("extend", "retract"))
+    return Tuning(cal, speeds, identify_run_on([train]))
 
 
-def run_condition(args) -> list[dict]:
-    """Every strategy on one condition (a worker's unit of work)."""
-    circuit, cal, pipe, cond = args
-    rows = []
-    for name, make in _strategies(circuit, cal, pipe).items():
-        plant = Plant(circuit, supply_pressure=cond.supply_mpa * 1e6, x0=cond.x0_mm * 1e-3, seed=cond.seed)
-        plant.run([Step(0, 0.5, external_force=cond.load_kn * 1e3)])  # at rest under its load
-        r = run_move(plant, make(), cond.target_mm * 1e-3, external_force=cond.load_kn * 1e3)
-        rows.append({"strategy": name, **asdict(cond), "pipe": pipe, "final_mm": r.final * 1e3,
-                     "error_mm": r.error * 1e3, "abs_error_mm": abs(r.error) * 1e3,
+def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int):
+    stroke = circuit.cylinder.stroke
+    if strategy == "time-based":
+        return TimeBased(stroke, *tuning.speeds, n=n)
+    if strategy == "pressure-based":
+        return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n)
+    if strategy == "pressure + load observer":
+        return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n, observe_load=True)
+    if strategy == "sensor-feedback":
+        return SensorFeedback(stroke, tuning.run_on.get(1, 0.05), run_on_retract=tuning.run_on.get(-1), n=n)
+    raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")
+
+
+def run_group(args) -> tuple[list[dict], dict]:
+    """One strategy on conditions that share a circuit and a seed, all at once (a worker's
+    unit of work); the rows, and the moves of the conditions in ``keep``."""
+    strategy, circuit, conds, tuning, keep = args
+    pipe = pipe_label(circuit)
+    loads = np.array([c.load_kn * 1e3 for c in conds])
+    plant = Plant(circuit, n=len(conds), supply_pressure=np.array([c.supply_mpa * 1e6 for c in conds]),
+                  x0=np.array([c.x0_mm * 1e-3 for c in conds]), seed=conds[0].seed)
+    plant.run([[Step(0, 0.5, external_force=f)] for f in loads])  # settled under its load ...
+    ctl = _controller(strategy, circuit, tuning, pipe, len(conds))
+    results = run_moves(plant, ctl, np.array([c.target_mm * 1e-3 for c in conds]), external_force=loads,
+                        rest=1.0)  # ... and watched at rest before the move
+    rows, kept = [], {}
+    for c, r in zip(conds, results):
+        rows.append({"strategy": strategy, **asdict(c), "final_mm": r.final * 1e3, "error_mm": r.error * 1e3,
+                     "abs_error_mm": abs(r.error) * 1e3,
                      "error_pct_stroke": 100 * abs(r.error) / circuit.cylinder.stroke, "time_s": r.time_to_target,
                      "overshoot_mm": r.overshoot * 1e3, "switchings": r.switchings, "status": r.status,
                      "fault": r.fault})
-    return rows
+        if c in keep:
+            kept[(strategy, c)] = r
+    return rows, kept
 
 
 def summarise(rows: list[dict]) -> list[dict]:
     """Per strategy and supply pressure: the documented summary keys."""
     out = []
-    keys = sorted({(r["strategy"], r["supply_mpa"]) for r in rows})
-    for strategy, supply in keys:
-        sub = [r for r in rows if r["strategy"] == strategy and r["supply_mpa"] == supply]
-        e = np.array([r["abs_error_mm"] for r in sub])
-        out.append({"strategy": strategy, "supply_mpa": supply, "n_runs": len(sub),
-                    "mean_error_mm": float(e.mean()), "p95_error_mm": float(np.percentile(e, 95)),
-                    "max_error_mm": float(e.max()), "mean_time_s": float(np.mean([r["time_s"] for r in sub]))})
+    for strategy in dict.fromkeys(r["strategy"] for r in rows):
+        for supply in sorted({r["supply_mpa"] for r in rows}):
+            sub = [r for r in rows if r["strategy"] == strategy and r["supply_mpa"] == supply]
+            if not sub:
+                continue
+            e = np.array([r["abs_error_mm"] for r in sub])
+            out.append({"strategy": strategy, "supply_mpa": supply, "n_runs": len(sub),
+                        "mean_error_mm": float(e.mean()), "p95_error_mm": float(np.percentile(e, 95)),
+                        "max_error_mm": float(e.max()), "mean_time_s": float(np.mean([r["time_s"] for r in sub]))})
     return out
 
 
-def compare(circuit: Circuit, pipe: str, out: Path, quick: bool = True, workers: int | None = None,
-            conditions: list[Condition] | None = None) -> list[dict]:
-    """Run the grid; write ``runs.csv``, ``summary.json`` and ``error_vs_pressure.png`` into
-    ``out``; return the summary."""
+def bands(rows: list[dict]) -> list[dict]:
+    """Per strategy, the two pressure bands of the targets (5-10 and 10-31.5 MPa; 10 MPa
+    counts in the upper band): 95th percentile and worst final error."""
+    out = []
+    for strategy in dict.fromkeys(r["strategy"] for r in rows):
+        for band, (lo, hi), target in (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, 31.5), 9.0)):
+            e = np.array([r["abs_error_mm"] for r in rows if r["strategy"] == strategy
+                          and lo <= r["supply_mpa"] <= hi and not (band == "5-10 MPa" and r["supply_mpa"] == 10.0)])
+            if e.size:
+                out.append({"strategy": strategy, "band": band, "n_runs": int(e.size),
+                            "p95_error_mm": float(np.percentile(e, 95)), "max_error_mm": float(e.max()),
+                            "target_p95_mm": target})
+    return out
+
+
+def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers: int | None = None,
+            conditions: list[Condition] | None = None, strategies=STRATEGIES) -> list[dict]:
+    """Run the grid over ``circuits`` (name -> circuit; the quick grid takes the first); write
+    ``runs.csv``, ``summary.json``, ``bands.json`` and the figures (``error_vs_pressure.png``,
+    ``error_distribution.png``, ``trajectory.png``) into ``out``; return the summary."""
     import pandas as pd
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cal = calibrate_for(circuit, pipe)
-    conditions = grid(quick) if conditions is None else conditions
-    jobs = [(circuit, cal, pipe, c) for c in conditions]
+    conditions = grid(quick, list(circuits)) if conditions is None else conditions
+    groups: dict[tuple, list[Condition]] = {}
+    for c in conditions:
+        groups.setdefault((c.circuit, c.valve_ms, c.seed), []).append(c)
+    made: dict[tuple, Circuit] = {}
+    tunings: dict[tuple, Tuning] = {}
+    for name, valve in tqdm(dict.fromkeys(k[:2] for k in groups), desc="calibrate", unit="circuit", disable=None,
+                            leave=False):
+        base = circuits[name]
+        made[(name, valve)] = circ = with_valve_response(base, valve * 1e-3) if valve > 0 else base
+        tunings[(name, valve)] = calibrate_for(circ, pipe_label(circ))
+    keep = {trajectory_condition(conditions)}
+    jobs = [(s, made[k[:2]], conds, tunings[k[:2]], keep) for s in strategies for k, conds in groups.items()]
     workers = workers or min(2, os.cpu_count() or 1)
     rows: list[dict] = []
+    kept: dict = {}
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for part in tqdm(pool.map(run_condition, jobs), total=len(jobs), desc="compare", unit="condition",
-                             disable=None, leave=False):
-                rows += part
+            parts = list(tqdm(pool.map(run_group, jobs), total=len(jobs), desc="compare", unit="group",
+                              disable=None, leave=False))
     else:
-        for job in tqdm(jobs, desc="compare", unit="condition", disable=None, leave=False):
-            rows += run_condition(job)
+        parts = [run_group(j) for j in tqdm(jobs, desc="compare", unit="group", disable=None, leave=False)]
+    for r, k in parts:
+        rows += r
+        kept.update(k)
     pd.DataFrame(rows).to_csv(out / "runs.csv", index=False, float_format="%.4f")
     summary = summarise(rows)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _figure(summary, out / "error_vs_pressure.png", circuit.cylinder.stroke)
+    (out / "bands.json").write_text(json.dumps(bands(rows), indent=2))
+    stroke = next(iter(circuits.values())).cylinder.stroke
+    _figure_pressure(summary, out / "error_vs_pressure.png", stroke)
+    _figure_distribution(rows, out / "error_distribution.png", stroke)
+    if kept:
+        _figure_trajectory(kept, out / "trajectory.png")
     return summary
 
 
-def _figure(summary: list[dict], path: Path, stroke: float) -> None:
+def trajectory_condition(conditions: list[Condition]) -> Condition:
+    """The condition drawn as a trajectory: a loaded one away from the time-based reference."""
+    return max(conditions, key=lambda c: (c.load_kn > 0, c.supply_mpa != REFERENCE_MPA, abs(c.target_mm - c.x0_mm),
+                                          -abs(c.supply_mpa - 25.0)))
+
+
+def _plt():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _figure_pressure(summary: list[dict], path: Path, stroke: float) -> None:
+    plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 5))
     for strategy in dict.fromkeys(s["strategy"] for s in summary):
         sub = [s for s in summary if s["strategy"] == strategy]
         ax.plot([s["supply_mpa"] for s in sub], [s["p95_error_mm"] for s in sub], "o-", label=f"{strategy}, 95th pct")
-    ax.axhline(0.01 * stroke * 1e3, color="k", ls="--", lw=0.8, label="1 % of stroke")
+    ax.plot([5, 10, 10, 31.5], [18, 18, 9, 9], "k--", lw=0.8, label="target (1 % of stroke above 10 MPa)")
     ax.set_yscale("log")
     ax.set_xlabel("supply pressure [MPa]")
     ax.set_ylabel("final position error [mm]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title(f"position error by strategy (time-based calibrated at {REFERENCE_MPA:g} MPa)")
+    ax.set_title(f"position error by strategy (time-based calibrated at {REFERENCE_MPA:g} MPa, no load)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _figure_distribution(rows: list[dict], path: Path, stroke: float) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    names = list(dict.fromkeys(r["strategy"] for r in rows))
+    data = [np.maximum([r["abs_error_mm"] for r in rows if r["strategy"] == s], 0.01) for s in names]
+    ax.boxplot(data, orientation="horizontal", whis=(5, 95))
+    ax.set_yticks(range(1, len(names) + 1), names)
+    for i, d in enumerate(data, start=1):
+        ax.plot(d, np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), ".", ms=3, alpha=0.5)
+    ax.axvline(0.01 * stroke * 1e3, color="k", ls="--", lw=0.8, label="1 % of stroke")
+    ax.set_xscale("log")
+    ax.set_xlabel("|final position error| [mm] (box: quartiles, whiskers 5-95 %)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(f"final position error, every run ({len(rows) // max(len(names), 1)} per strategy)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _figure_trajectory(kept: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 5))
+    cond = next(iter(kept))[1]
+    for (strategy, _), r in kept.items():
+        t = r.time - r.time[0]
+        line, = ax.plot(t, r.x * 1e3, lw=1.2, label=f"{strategy}: stops {r.error * 1e3:+.1f} mm from the target")
+        off = np.flatnonzero(r.command == 0)
+        on = np.flatnonzero(r.command != 0)
+        if on.size and off.size and off[-1] > on[-1]:
+            i = on[-1] + 1
+            ax.annotate("valve off", (t[i], r.x[i] * 1e3), xytext=(t[i] + 0.3, r.x[i] * 1e3 - 60 * np.sign(r.error or 1)),
+                        arrowprops={"arrowstyle": "->", "color": line.get_color()}, fontsize=7, color=line.get_color())
+    ax.axhline(cond.target_mm, color="k", ls="--", lw=0.8, label=f"target {cond.target_mm:g} mm")
+    ax.set_xlabel("time from the move's start [s]")
+    ax.set_ylabel("piston position (true) [mm]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"one move: {cond.x0_mm:g} -> {cond.target_mm:g} mm at {cond.supply_mpa:g} MPa, "
+                 f"{cond.load_kn:g} kN unknown load ({cond.circuit})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

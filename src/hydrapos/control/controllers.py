@@ -1,9 +1,10 @@
-"""Controllers that switch an on/off directional valve to move a cylinder to a target.
+"""Controllers that switch on/off directional valves to move cylinders to their targets.
 
-One interface for all: :meth:`Controller.start` with the target and the known start position,
-then every control period (0.5 ms) :meth:`Controller.command` takes the sensor readings of one
-cylinder (SI, as :class:`hydrapos.sim.plant.Readings` gives them) and returns −1, 0 or +1. It
-runs unchanged against the simulator and, later, real I/O.
+One interface for all, vectorised over N cylinders (one controller for a face's supports):
+:meth:`Controller.start` with each cylinder's target and known start position, then every
+control period (0.5 ms) :meth:`Controller.command` takes the sensor readings (SI, arrays of
+shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the commands
+(−1, 0 or +1 each). It runs unchanged against the simulator and, later, real I/O.
 
 - :class:`TimeBased` — today's practice on faces: the valve on for distance / speed, the speed
   calibrated at one reference pressure.
@@ -12,19 +13,18 @@ runs unchanged against the simulator and, later, real I/O.
   identified off delay) reaches the target.
 - :class:`SensorFeedback` — the same cut-off on a displacement sensor.
 
-Safety in every one (:class:`Controller`): one command at a time (never both solenoids); a
+Safety in every one (:class:`Controller`): one command per cylinder (never both solenoids); a
 maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen for 25 ms)
-de-energises the valve and latches ``fault``; a target short of a stop is never driven into.
+de-energises that valve and latches its ``fault``; a target short of a stop is never driven
+into (targets must lie inside the stroke, and every cut-off aims at the target).
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from hydrapos.calibration.model import Calibration
-from hydrapos.estimation import StrokeEstimator
+from hydrapos.estimation import EstimatorSettings, StrokeEstimator
 from hydrapos.estimation import kernel as EK
 
 FROZEN_SAMPLES = 50  # 25 ms at 2 kHz of an exactly repeated value: a frozen sensor
@@ -32,72 +32,86 @@ P_RANGE = (-0.5e6, 40e6)
 
 
 class Controller:
-    """Base: the move's bookkeeping and the safety rules; subclasses decide when to stop."""
+    """Base: the moves' bookkeeping and the safety rules; subclasses decide when to stop.
+
+    ``status`` per cylinder is ``idle``, ``moving``, ``done`` or ``fault`` (then ``fault``
+    says why); ``switchings`` counts the off commands of the move.
+    """
 
     #: the channels a controller reads (for fault detection)
     channels: tuple[str, ...] = ("p_in", "p_out")
 
-    def __init__(self, stroke: float, max_on_time: float = 60.0, tolerance: float = 1e-3):
+    def __init__(self, stroke: float, n: int = 1, max_on_time: float = 60.0, tolerance: float = 1e-3):
         self.stroke = stroke
+        self.n = n
         self.max_on_time = max_on_time
         self.tolerance = tolerance
-        self.status = "idle"
-        self.fault = ""
+        self.status = np.full(n, "idle", dtype=object)
+        self.fault = np.full(n, "", dtype=object)
+        self.direction = np.zeros(n, dtype=np.int8)
+        self.switchings = np.zeros(n, dtype=np.int64)
 
-    def start(self, target: float, x0: float, t0: float = 0.0) -> None:
-        if not 0.0 <= target <= self.stroke:
-            raise ValueError(f"target {target * 1e3:g} mm is outside the stroke 0..{self.stroke * 1e3:g} mm")
+    def start(self, target, x0, t0: float = 0.0) -> None:
+        """Begin a move of every cylinder from ``x0`` to ``target`` [m] (scalars or (N,))."""
+        target = np.broadcast_to(np.asarray(target, dtype=float), (self.n,)).copy()
+        x0 = np.broadcast_to(np.asarray(x0, dtype=float), (self.n,)).copy()
+        bad = np.flatnonzero(~((target >= 0.0) & (target <= self.stroke)))
+        if bad.size:
+            raise ValueError(f"target {target[bad[0]] * 1e3:g} mm (cylinder {bad[0]}) is outside the stroke "
+                             f"0..{self.stroke * 1e3:g} mm")
         self.target, self.x0, self.t0 = target, x0, t0
-        self.direction = 0 if abs(target - x0) <= self.tolerance else (1 if target > x0 else -1)
-        self.status = "moving" if self.direction else "done"
-        self.fault = ""
-        self.switchings = 0
-        self._last: dict[str, float] = {}
-        self._same: dict[str, int] = {}
+        self.direction = np.where(np.abs(target - x0) <= self.tolerance, 0, np.sign(target - x0)).astype(np.int8)
+        self.status = np.where(self.direction != 0, "moving", "done").astype(object)
+        self.fault = np.full(self.n, "", dtype=object)
+        self.switchings = np.zeros(self.n, dtype=np.int64)
+        self._last = {ch: np.full(self.n, np.nan) for ch in self.channels}
+        self._same = {ch: np.zeros(self.n, dtype=np.int64) for ch in self.channels}
         self._begin()
 
     def _begin(self) -> None:
         """Subclass hook at the start of a move."""
 
-    def _faulty(self, measured: dict) -> str:
+    def _faults(self, measured: dict) -> np.ndarray:
+        """Per cylinder: '' or what is wrong with its readings (frozen counts kept every sample)."""
+        found = np.full(self.n, "", dtype=object)
         for ch in self.channels:
-            v = float(measured[ch])
+            v = np.broadcast_to(np.asarray(measured[ch], dtype=float), (self.n,))
             lo, hi = (P_RANGE if ch.startswith("p_") else (-0.05, self.stroke + 0.05))
-            if not math.isfinite(v):
-                return f"{ch} is NaN"
-            if not lo <= v <= hi:
-                return f"{ch} = {v:g} is out of range"
-            if self._last.get(ch) == v:
-                self._same[ch] = self._same.get(ch, 0) + 1
-                if self._same[ch] >= FROZEN_SAMPLES:
-                    return f"{ch} is frozen at {v:g}"
-            else:
-                self._same[ch] = 0
-            self._last[ch] = v
-        return ""
+            same = v == self._last[ch]
+            self._same[ch] = np.where(same, self._same[ch] + 1, 0)
+            self._last[ch] = v.copy()
+            for i in np.flatnonzero(found == ""):
+                if not np.isfinite(v[i]):
+                    found[i] = f"{ch} is NaN"
+                elif not lo <= v[i] <= hi:
+                    found[i] = f"{ch} = {v[i]:g} is out of range"
+                elif self._same[ch][i] >= FROZEN_SAMPLES:
+                    found[i] = f"{ch} is frozen at {v[i]:g}"
+        return found
 
-    def command(self, time: float, valve_cmd_now: int, measured: dict) -> int:
-        """The valve command for the next period (−1, 0, +1)."""
-        self._observe(time, valve_cmd_now, measured)
-        if self.status != "moving":
-            return 0
-        fault = self._faulty(measured)
-        if fault:
-            self.status, self.fault = "fault", fault
-            return 0
-        if time - self.t0 > self.max_on_time:
-            self.status, self.fault = "fault", f"the move exceeded its maximum on-time {self.max_on_time:g} s"
-            return 0
-        if self._should_stop(time, measured):
-            self.status = "done"
-            self.switchings += 1
-            return 0
-        return self.direction
+    def command(self, time: float, valve_cmd_now, measured: dict) -> np.ndarray:
+        """The valve commands for the next period, (N,) in {−1, 0, +1}."""
+        now = np.broadcast_to(np.asarray(valve_cmd_now), (self.n,))
+        self._observe(time, now, measured)
+        moving = self.status == "moving"
+        if not moving.any():
+            return np.zeros(self.n, dtype=np.int8)
+        fault = self._faults(measured)
+        faulted = moving & (fault != "")
+        self.status[faulted], self.fault[faulted] = "fault", fault[faulted]
+        late = moving & ~faulted & (time - self.t0 > self.max_on_time)
+        self.status[late] = "fault"
+        self.fault[late] = f"the move exceeded its maximum on-time {self.max_on_time:g} s"
+        going = moving & ~faulted & ~late
+        stop = going & self._should_stop(time, measured)
+        self.status[stop] = "done"
+        self.switchings[stop] += 1
+        return np.where(going & ~stop, self.direction, 0).astype(np.int8)
 
-    def _observe(self, time: float, valve_cmd_now: int, measured: dict) -> None:
+    def _observe(self, time: float, valve_cmd_now: np.ndarray, measured: dict) -> None:
         """Subclass hook: every sample, moving or not (estimators keep integrating)."""
 
-    def _should_stop(self, time: float, measured: dict) -> bool:
+    def _should_stop(self, time: float, measured: dict) -> np.ndarray:
         raise NotImplementedError
 
 
@@ -108,59 +122,61 @@ class TimeBased(Controller):
 
     def __init__(self, stroke: float, speed_extend: float, speed_retract: float, **kw):
         super().__init__(stroke, **kw)
-        self.speeds = {1: speed_extend, -1: speed_retract}
+        self.speeds = (speed_extend, speed_retract)
 
     def _begin(self) -> None:
-        if self.direction:
-            self.on_time = abs(self.target - self.x0) / self.speeds[self.direction]
+        speed = np.where(self.direction >= 0, self.speeds[0], self.speeds[1])
+        self.on_time = np.abs(self.target - self.x0) / speed
 
-    def _should_stop(self, time, measured) -> bool:
+    def _should_stop(self, time, measured):
         return time - self.t0 >= self.on_time
 
 
 class _CutOff(Controller):
     """Off when the position plus the predicted run-on reaches the target."""
 
-    def __init__(self, stroke: float, run_on_time: float, **kw):
+    def __init__(self, stroke: float, run_on_time: float, run_on_retract: float | None = None, **kw):
         super().__init__(stroke, **kw)
-        self.run_on_time = run_on_time
+        self.run_on = (run_on_time, run_on_time if run_on_retract is None else run_on_retract)
 
-    def _position_speed(self, time, measured) -> tuple[float, float]:
+    def _position_speed(self, time, measured) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def _should_stop(self, time, measured) -> bool:
+    def _should_stop(self, time, measured):
         x, v = self._position_speed(time, measured)
-        predicted = x + v * self.run_on_time
-        return (predicted - self.target) * self.direction >= 0.0
+        run_on = np.where(self.direction >= 0, self.run_on[0], self.run_on[1])
+        return (x + v * run_on - self.target) * self.direction >= 0.0
 
 
 class PressureBased(_CutOff):
     """The paper's controller: the stroke from pressure (a :class:`StrokeEstimator` on the
-    calibration), off when it plus speed × the identified off delay reaches the target."""
+    calibration), off when it plus speed × the identified off delay reaches the target.
+    ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed)."""
 
-    def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None, **kw):
-        self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe)
+    def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
+                 observe_load: bool = False, **kw):
+        n = kw.get("n", 1)
+        settings = EstimatorSettings(observe_load=observe_load)
+        self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, settings=settings)
         st = self.estimator.settings
-        run_on = {1: st.delay_off, -1: st.delay_off if st.delay_off_retract is None else st.delay_off_retract}
-        super().__init__(stroke, run_on_time=run_on[1], **kw)
-        self._run_on = run_on
-        self._x = 0.0
-        self._v = 0.0
+        super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
+        self._x = np.zeros(n)
+        self._v = np.zeros(n)
 
     def start(self, target, x0, t0=0.0):
         self.estimator.state[:, EK.X] = x0  # a move starts from a known position ...
         self.estimator.state[:, EK.SIG] = 0.0
         super().start(target, x0, t0)
-        if self.direction:
-            self.run_on_time = self._run_on[self.direction]
 
     def _observe(self, time, valve_cmd_now, measured):
         # ... and the estimator follows every sample, moving or not
-        o = self.estimator.update([time], [valve_cmd_now], [measured["p_in"]], [measured["p_out"]])
-        self._x = float(o["x"][0])
-        d = self.direction if self.status == "moving" else 0
-        area = self.estimator.prm[0, EK.AIN_E] if d >= 0 else self.estimator.prm[0, EK.AIN_R]
-        self._v = d * float(o["flow"][0]) / area
+        o = self.estimator.update([time], valve_cmd_now[None, :],
+                                  np.asarray(measured["p_in"], dtype=float).reshape(1, -1),
+                                  np.asarray(measured["p_out"], dtype=float).reshape(1, -1))
+        self._x = o["x"][0]
+        d = np.where(self.status == "moving", self.direction, 0)
+        area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
+        self._v = d * o["flow"][0] / area
 
     def _position_speed(self, time, measured):
         return self._x, self._v
@@ -168,25 +184,33 @@ class PressureBased(_CutOff):
 
 class SensorFeedback(_CutOff):
     """The same cut-off on a displacement sensor (the reference a sensor-equipped cylinder
-    gives): position and speed from a 10 ms running fit of the sensor."""
+    gives): position and speed from a 10 ms least-squares line through the sensor."""
 
     channels = ("x",)
 
     def __init__(self, stroke: float, run_on_time: float, window: int = 20, **kw):
         super().__init__(stroke, run_on_time, **kw)
         self.window = window
-        self._t: list[float] = []
-        self._x: list[float] = []
+        self._begin()
+
+    def _begin(self) -> None:
+        self._t = np.full(self.window, np.nan)
+        self._x = np.full((self.window, self.n), np.nan)
+        self._k = 0
 
     def _observe(self, time, valve_cmd_now, measured):
-        self._t.append(time)
-        self._x.append(float(measured["x"]))
-        if len(self._t) > self.window:
-            del self._t[0], self._x[0]
+        i = self._k % self.window
+        self._t[i] = time
+        self._x[i] = np.asarray(measured["x"], dtype=float)
+        self._k += 1
 
     def _position_speed(self, time, measured):
-        if len(self._t) < 3:
-            return float(measured["x"]), 0.0
-        t = np.asarray(self._t) - self._t[-1]
-        slope, intercept = np.polyfit(t, np.asarray(self._x), 1)
-        return float(intercept), float(slope)
+        x_now = np.asarray(measured["x"], dtype=float)
+        if self._k < 3:
+            return x_now, np.zeros(self.n)
+        m = min(self._k, self.window)
+        t = self._t[:m] - time
+        x = self._x[:m]
+        tc = t - t.mean()
+        slope = (tc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / (tc @ tc)
+        return x.mean(axis=0) - slope * t.mean(), slope

@@ -1,4 +1,4 @@
-"""The closed loop: a controller drives one circuit of a plant, sample by sample."""
+"""The closed loop: a controller drives the circuits of a plant, sample by sample."""
 
 from __future__ import annotations
 
@@ -28,39 +28,66 @@ class MoveResult:
     command: np.ndarray
 
 
-def run_move(plant: Plant, controller: Controller, target: float, settle: float = 1.0,
-             max_time: float = 60.0, external_force: float | None = None) -> MoveResult:
-    """Drive circuit 0 of ``plant`` to ``target`` [m] from where it rests, then hold for
-    ``settle`` seconds and report where it stopped. ``external_force`` [N] acts throughout
-    (+ pushes the rod in); default the circuit's load."""
-    if plant.n != 1:
-        raise ValueError("run_move drives a plant of one circuit")
+def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0, max_time: float = 60.0,
+              external_force=None, rest: float = 0.0) -> list[MoveResult]:
+    """Drive every circuit of ``plant`` to its target [m] from where it rests, hold each for
+    ``settle`` seconds after its valve went off, and report where each stopped.
+    ``external_force`` [N, scalar or per circuit] acts throughout (+ pushes the rod in);
+    default each circuit's load. ``rest`` [s] at rest first, the controller watching (as
+    one on a face always is: its estimator learns the supply pressure at rest). The
+    controller must be made for ``plant.n`` cylinders."""
+    n = plant.n
+    if controller.n != n:
+        raise ValueError(f"the controller drives {controller.n} cylinders, the plant has {n}")
     dt = plant.settings.sample_dt
-    readings = plant.step(0, external_force)  # one sample at rest: the first readings
-    x0 = float(readings.true["x"][0])
+    idle = np.zeros(n, np.int8)
+    readings = plant.step(idle, external_force)  # one sample at rest: the first readings
+    for _ in range(int(round(rest / dt))):
+        controller.command(float(readings.time[0]), idle, readings.measured)  # idle: observes, returns 0
+        readings = plant.step(idle, external_force)
+    x0 = readings.true["x"].copy()
     t_begin = float(readings.time[0])
-    controller.start(target, x0, t_begin)
-    cmd = 0
+    controller.start(targets, x0, t_begin)
+    cmd = np.zeros(n, np.int8)
+    t_off = np.where(controller.status != "moving", t_begin, np.nan)
+    settle_steps = int(round(settle / dt))
+    left = np.where(np.isnan(t_off), -1, settle_steps)  # samples of settling still to go (-1: moving)
+    end = np.full(n, -1)
     ts, xs, cs = [], [], []
-    t_off = None
-    settle_left = int(round(settle / dt))
-    for _ in range(int(round(max_time / dt))):
-        measured = {k: float(v[0]) for k, v in readings.measured.items()}
+    for k in range(int(round(max_time / dt))):
         t = float(readings.time[0])
-        cmd = controller.command(t, cmd, measured)
-        if controller.status != "moving" and t_off is None:
-            t_off = t
+        cmd = controller.command(t, cmd, readings.measured)
+        off = (controller.status != "moving") & np.isnan(t_off)
+        t_off[off] = t
+        left[off] = settle_steps
         readings = plant.step(cmd, external_force)
         ts.append(float(readings.time[0]))
-        xs.append(float(readings.true["x"][0]))
+        xs.append(readings.true["x"].copy())
         cs.append(cmd)
-        if t_off is not None:
-            settle_left -= 1
-            if settle_left <= 0:
-                break
-    x = np.asarray(xs)
-    direction = controller.direction or 1
-    over = float(max(0.0, np.max((x - target) * direction))) if len(x) else 0.0
-    final = float(x[-1]) if len(x) else x0
-    return MoveResult(target, x0, final, final - target, (t_off or ts[-1]) - t_begin, over, controller.switchings,
-                      controller.status, controller.fault, np.asarray(ts), x, np.asarray(cs, dtype=np.int8))
+        settling = left >= 0
+        left[settling] -= 1
+        end[settling & (left <= 0) & (end < 0)] = k
+        if np.all(end >= 0):
+            break
+    time, x, command = np.asarray(ts), np.asarray(xs), np.asarray(cs, dtype=np.int8)
+    end[end < 0] = len(time) - 1
+    results = []
+    for i in range(n):
+        xi = x[: end[i] + 1, i]
+        direction = controller.direction[i] or 1
+        target = float(controller.target[i])
+        over = float(max(0.0, np.max((xi - target) * direction)))
+        final = float(xi[-1])
+        off = t_off[i] if np.isfinite(t_off[i]) else time[end[i]]
+        results.append(MoveResult(target, float(x0[i]), final, final - target, float(off - t_begin), over,
+                                  int(controller.switchings[i]), str(controller.status[i]), str(controller.fault[i]),
+                                  time[: end[i] + 1], xi, command[: end[i] + 1, i]))
+    return results
+
+
+def run_move(plant: Plant, controller: Controller, target: float, settle: float = 1.0,
+             max_time: float = 60.0, external_force: float | None = None) -> MoveResult:
+    """One circuit: :func:`run_moves` for a plant of one circuit."""
+    if plant.n != 1:
+        raise ValueError("run_move drives a plant of one circuit; use run_moves for more")
+    return run_moves(plant, controller, target, settle, max_time, external_force)[0]

@@ -20,8 +20,8 @@ from numba import njit
 N_PARAM = 39
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
- CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP) = range(20)
-N_STATE = 20
+ CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP, N_HOLD) = range(21)
+N_STATE = 21
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -72,7 +72,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
         d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
         have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
-        load, load_ok, load_snap, t_snap = st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP]
+        load, load_ok, load_snap, t_snap, n_hold = st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD]
         for i in range(m):
             t = time[i]
             flag = 0
@@ -121,7 +121,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 # the supply pressure at rest, once the closing transient has passed: the
                 # reference of the stop detector and of the supply relation
                 if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
-                    w = dt / (tau_hold + dt) if have_hold > 0.0 else 1.0
+                    n_hold += 1.0  # a plain mean of the first samples, then a running one
+                    w = max(dt / (tau_hold + dt), 1.0 / n_hold)
                     p_hold += w * (pi - p_hold)
                     have_hold = 1.0
             elif at_stop > 0.0:
@@ -212,5 +213,5 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
         st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
-        st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP] = load, load_ok, load_snap, t_snap
+        st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD] = load, load_ok, load_snap, t_snap, n_hold
     return -1

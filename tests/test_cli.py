@@ -60,8 +60,6 @@ def test_params_file_wherever_preset(capsys, tmp_path):
     path.write_text(preset_path("paper-dn10").read_text())
     code, out, _ = run(capsys, "steady", "--params", str(path), "--p-in", "20", "--json")
     assert code == 0 and json.loads(out)["circuit"] == "paper-dn10"
-    code, out, _ = run(capsys, "demo", "--params", str(path))
-    assert code == 0 and "paper-dn10" in out
     code, out, _ = run(capsys, "params", "check", str(path))
     assert code == 0 and "valid" in out
 
@@ -73,12 +71,28 @@ def test_presets_and_params_show(capsys):
     assert code == 0 and tomllib.loads(out)["pipe_c1"]["diameter_mm"] == 10.0
 
 
-def test_demo_prints_the_steady_table(capsys):
-    code, out, _ = run(capsys, "demo")
-    assert code == 0
-    main(["steady", "--preset", "paper-dn20", "--sweep", "5:31.5:6"])
-    sweep = capsys.readouterr().out
-    assert out.endswith(sweep)  # the demo is, for now, exactly the documented sweep
+def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
+    """The demo's quick path on a reduced grid: two bench pressures, two control conditions."""
+    from hydrapos.control.compare import Condition
+    from hydrapos.experiments.demo import format_summary, run_demo
+
+    conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
+    result = run_demo(tmp_path / "report", progress=lambda m: None, conditions=conds, sweep_mpa=(8.0, 16.0, 25.0))
+    page = (tmp_path / "report" / "index.html").read_text()
+    assert page.count("data:image/png;base64,") >= 5  # figures embedded ...
+    assert "http://" not in page and "https://" not in page and "<script" not in page  # ... nothing fetched
+    assert {r["estimator"] for r in result["estimation"]} >= {"self-calibration alone", "paper's plain model"}
+    assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "pressure-based",
+                                                                "pressure + load observer", "sensor-feedback"}
+    text = format_summary(result)
+    assert "stroke estimation" in text and "position control" in text
+    on_disk = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert on_disk["control"] == result["control"]
+
+
+def test_demo_command_help(capsys):
+    code, out, _ = run(capsys, "demo", "--help")
+    assert code == 0 and "--full" in out and "hydrapos-report" in out
 
 
 ERRORS = [

@@ -20,7 +20,6 @@ from hydrapos.report.steady import format_point, format_sweep, point_records
 from hydrapos.units import from_si, to_si
 
 DEFAULT_PRESET = "paper-dn20"
-DEMO_SWEEP = "5:31.5:6"  #: the test method of section 3.3: 5 ... 31.5 MPa
 
 
 def circuit_options(f):
@@ -152,15 +151,20 @@ def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: f
 
 
 @cli.command()
-@circuit_options
-def demo(preset, params_file):
-    """The main job on a built-in preset. For now: the steady table of the paper's test
-    method (section 3.3), both directions, 5 to 31.5 MPa; the same as
-    `hydrapos steady --sweep 5:31.5:6`."""
-    circuit = pick_circuit(preset, params_file)
-    click.echo(f"hydrapos demo: {circuit.description}\n")
-    records = sweep_records(circuit, parse_sweep(DEMO_SWEEP), 0.0, circuit.load.external_force)
-    click.echo(format_sweep_block(circuit, records))
+@click.option("--full", is_flag=True, help="The full control grid (DN10 and DN20, valves 30-150 ms, loads 0-30 kN, "
+              "two seeds: hours on 2 cores) instead of the quick one.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("hydrapos-report"),
+              show_default=True, help="Folder for the report (index.html), its data and figures.")
+def demo(full, out_dir):
+    """The main job: the paper's pipeline end to end on the built-in presets. Simulate the
+    bench sweep, calibrate from it (operating points and self-calibration), the flow error
+    table, stroke-estimation accuracy, the control comparison; write a self-contained HTML
+    report and print the summary. Under 3 minutes on 2 cores without --full."""
+    from hydrapos.experiments.demo import format_summary, run_demo
+
+    result = run_demo(out_dir, full=full, progress=lambda m: click.echo(m, err=True))
+    click.echo(format_summary(result))
+    click.echo(f"report: {result['report']}")
 
 
 @cli.command()

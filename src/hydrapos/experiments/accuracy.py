@@ -1,0 +1,91 @@
+"""Stroke-estimation accuracy on simulator runs a calibration never saw.
+
+The evaluation runs differ from the calibration's in seed, supply pressure (between and
+beyond the calibration's) and schedule: partial strokes, holds and reversals, ending with two
+full strokes (the stops re-zero). Every sample of every run is scored against the true stroke.
+Used by ``hydrapos demo`` and ``benchmarks/estimation.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from hydrapos.calibration.model import Calibration, FlowModel
+from hydrapos.estimation import EstimatorSettings, StrokeEstimator
+from hydrapos.params import Circuit
+from hydrapos.physics.series import series_k
+from hydrapos.physics.steady import k_extension, k_retraction
+from hydrapos.sim.plant import Plant, Step
+
+MOVES = [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), Step(-1, 0.9), Step(0, 0.5),
+         Step(1, 12.0, True), Step(1, 0.3), Step(0, 0.5), Step(-1, 1.2), Step(1, 0.6), Step(0, 0.4),
+         Step(-1, 30.0, True), Step(-1, 0.3)]
+#: the target bands of issue 4: evaluation pressures [Pa] and the stroke error target [m]
+BANDS = {"5-10 MPa": ((5.5e6, 7.5e6, 9.5e6), 18e-3), "10-31.5 MPa": ((11e6, 16e6, 22e6, 27e6, 31.5e6), 9e-3)}
+
+
+def plain_models(circuit: Circuit) -> tuple[FlowModel, FlowModel]:
+    """The paper's Eqs. (15) and (27) with F = 0 and k from the structure of Eqs. (11), (14),
+    (24), (26): filter, valve, check valve, breaker (no hoses)."""
+    c = circuit
+    a2, a1 = c.cylinder.area_rodless, c.cylinder.area_rod
+    k2x = series_k(c.filter.k, c.valve.k, c.check_valve.k)  # Eq. (11)
+    k1x = series_k(c.valve.k, c.return_breaker.k)  # Eq. (14)
+    k2x2 = series_k(c.filter.k, c.valve.k)  # Eq. (24)
+    k1x1 = series_k(c.return_breaker.k, c.check_valve.k, c.valve.k)  # Eq. (26)
+    ext = FlowModel("plain", "extend", "orifice", a2, a1, float(k_extension(a1, a2, k1x, k2x)), 0.0)
+    ret = FlowModel("plain", "retract", "orifice", a1, a2, float(k_retraction(a1, a2, k1x1, k2x2)), 0.0)
+    return ext, ret
+
+
+def evaluation_runs(circuit: Circuit, loads=(0.0,), seed: int = 100) -> dict[str, list]:
+    """Per band, the evaluation runs (one per pressure and load; loads [N] unknown to the
+    calibration, + pushes the rod in)."""
+    out = {}
+    for band, (pressures, _) in BANDS.items():
+        runs = []
+        for i, p in enumerate(pressures):
+            for j, load in enumerate(loads):
+                sched = [replace(s, external_force=load) for s in MOVES]
+                runs.append(Plant(circuit, supply_pressure=p, seed=seed + 10 * i + j).run(sched)[0])
+        out[band] = runs
+    return out
+
+
+def estimators(circuit: Circuit, calibrations: dict[str, Calibration], pipe: str) -> dict:
+    """Named makers of estimators: each calibration as given (with its delays, without the load
+    observer), the same with the load observer where the calibration has a supply relation,
+    and the paper's plain model."""
+    stroke = circuit.cylinder.stroke
+    made = {}
+    for name, cal in calibrations.items():
+        made[name] = lambda cal=cal: StrokeEstimator.from_calibration(cal, stroke, pipe=pipe)
+        if cal.supply is not None:
+            made[f"{name} + load observer"] = lambda cal=cal: StrokeEstimator.from_calibration(
+                cal, stroke, pipe=pipe, settings=EstimatorSettings(observe_load=True))
+    ext, ret = plain_models(circuit)
+    made["paper's plain model"] = lambda: StrokeEstimator(ext, ret, stroke)
+    return made
+
+
+def stroke_errors(runs_by_band: dict[str, list], makers: dict) -> list[dict]:
+    """Worst and 95th-percentile stroke error over every sample, per band and estimator."""
+    rows = []
+    for band, runs in runs_by_band.items():
+        for name, make in makers.items():
+            e = np.concatenate([np.abs(make().update(r.time, r.valve_cmd, r.measured["p_in"],
+                                                     r.measured["p_out"])["x"] - r.true["x"]) for r in runs])
+            rows.append({"band": band, "estimator": name, "runs": len(runs), "max_mm": float(e.max() * 1e3),
+                         "p95_mm": float(np.percentile(e, 95) * 1e3), "target_mm": BANDS[band][1] * 1e3})
+    return rows
+
+
+def format_errors(rows: list[dict]) -> str:
+    lines = [f"{'band':12s} {'estimator':54s} {'runs':>4s} {'worst':>8s} {'p95':>8s} {'target':>7s}",
+             f"{'':12s} {'':54s} {'':>4s} {'mm':>8s} {'mm':>8s} {'mm':>7s}"]
+    for r in rows:
+        lines.append(f"{r['band']:12s} {r['estimator']:54s} {r['runs']:4d} {r['max_mm']:8.1f} {r['p95_mm']:8.1f} "
+                     f"{r['target_mm']:7.0f}")
+    return "\n".join(lines)

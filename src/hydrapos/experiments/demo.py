@@ -1,0 +1,166 @@
+"""The paper's whole pipeline, end to end, on the built-in presets (``hydrapos demo``).
+
+1. Simulate the bench sweep (section 3.3): full strokes at 5-30 MPa, DN10 and DN20, 2 kHz
+   logs with Table 2's sensors.
+2. Calibrate from it, per pipe layout: from operating points (the displacement sensor, Eq. 31)
+   and by self-calibration from the same logs with the displacement channel removed.
+3. The Table-8-style flow error table (Eq. 32) with the leave-one-out error beside it.
+4. Stroke-estimation accuracy on runs the calibration never saw (other seeds and pressures,
+   partial strokes, holds, reversals, an unknown 20 kN load), against the paper's plain model.
+5. The control comparison (the quick grid, or the full one).
+6. A self-contained HTML report and a summary for the terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from hydrapos.calibration.delays import identify_delays
+from hydrapos.calibration.points import calibrate_points, format_table, write_report
+from hydrapos.calibration.strokes import points_from_logs, self_calibrate
+from hydrapos.calibration.supply import describe_supply
+from hydrapos.control.compare import TRAINING, compare, pipe_label
+from hydrapos.experiments import accuracy
+from hydrapos.experiments.paper import bench_sweep_runs
+from hydrapos.params import load_preset
+from hydrapos.report.html import Report
+from hydrapos.sim.plant import Plant
+
+PRESETS = ("paper-dn20", "paper-dn10")
+LOAD = 20e3  # N: the unknown load of half the evaluation runs
+
+
+def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None) -> dict:
+    """Run the pipeline into folder ``out``; returns the summary (also ``out/summary.json``).
+    ``conditions`` and ``sweep_mpa`` shrink the control grid and the bench sweep (tests)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    timings = {}
+    report = Report("hydrapos demo: pressure-based stroke estimation and position control")
+    circuits = {name: load_preset(name) for name in PRESETS}
+    main = circuits[PRESETS[0]]
+    report.paragraph(f"Circuits: {'; '.join(c.description for c in circuits.values())}. Everything below is "
+                     "simulated by hydrapos (the paper's bench data are withheld); every figure is recomputed by "
+                     "`hydrapos demo`.", "note")
+
+    # 1. the bench sweep
+    progress("1/5 simulating the bench sweep (full strokes at 5-30 MPa, DN10 and DN20) ...")
+    t = time.perf_counter()
+    sweep = bench_sweep_runs(presets=PRESETS, pressures_mpa=sweep_mpa)
+    timings["bench sweep"] = time.perf_counter() - t
+
+    # 2-3. calibration and the flow error table
+    progress("2/5 calibrating from operating points and by self-calibration ...")
+    t = time.perf_counter()
+    fits, selfcal, tables = {}, {}, []
+    report.heading("1. Calibration from the bench sweep (the paper's Table 8, with leave-one-out)")
+    for name, c in circuits.items():
+        pipe = pipe_label(c)
+        logs = [r.as_log(f"{name}-{p:g}MPa") for n, p, _, r in sweep if n == name]
+        fit = calibrate_points(points_from_logs(logs, c, pipe), c)
+        fits[pipe] = fit
+        selfcal[pipe] = self_calibrate([r.as_log(f"{name}-{p:g}MPa", displacement=False)
+                                        for n, p, _, r in sweep if n == name], c, pipe)[0]
+        tables.append(format_table(fit))
+        png = write_report(fit, out / f"calibration-{pipe}")[1]
+        report.paragraph(f"{pipe}: flow model per direction fitted to the steady strokes (Eq. 31); the form "
+                         "(orifice or free exponent) chosen by leave-one-out.")
+        report.preformatted(format_table(fit))
+        report.figure(png, f"{pipe}: measured against fitted flow, and the relative error per point (Eq. 32)")
+        sc = selfcal[pipe]
+        lines = [f"{m.direction}: k = {m.k:.4g}, F = {m.force / 1e3:.2f} kN; flow at 20 MPa "
+                 f"{float(m.flow(20e6, 0.05e6)) * 60000:.1f} L/min against "
+                 f"{float(fit.calibration.model(pipe, m.direction).flow(20e6, 0.05e6)) * 60000:.1f} L/min "
+                 "from the operating points" for m in sc.models.values()]
+        if sc.supply is not None:
+            lines.append(describe_supply(sc.supply))
+        report.paragraph(f"{pipe} self-calibration from the same logs without the displacement sensor "
+                         f"(full strokes stop to stop): " + "; ".join(lines) + ".")
+    point_rows = [dict(r) for f in fits.values() for r in f.rows]
+    timings["calibration"] = time.perf_counter() - t
+
+    # 4. stroke-estimation accuracy on the main circuit
+    progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
+    t = time.perf_counter()
+    pipe = pipe_label(main)
+    train = [Plant(main, supply_pressure=p, seed=s).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}MPa")
+             for p, s in ((10e6, 9), (28e6, 8))]
+    tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe)[0]
+    cals = {"operating points + identified delays": tuned, "self-calibration alone": selfcal[pipe]}
+    runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
+    acc_rows = accuracy.stroke_errors(runs, accuracy.estimators(main, cals, pipe))
+    timings["estimation accuracy"] = time.perf_counter() - t
+    report.heading(f"2. Stroke estimation ({pipe}): error at every sample of runs the calibration never saw")
+    report.paragraph(f"{sum(len(v) for v in runs.values())} runs at pressures between and beyond the calibration's, "
+                     f"other seeds, partial strokes with holds and reversals, half of them under a {LOAD / 1e3:g} kN "
+                     "load the calibration never saw. Targets: 9 mm (1 % of the stroke) at 10-31.5 MPa, 18 mm at "
+                     "5-10 MPa.")
+    report.table(acc_rows, {"band": "band", "estimator": "estimator", "runs": "runs", "max_mm": "worst [mm]",
+                            "p95_mm": "95th pct [mm]", "target_mm": "target [mm]"}, 1,
+                 mark=lambda r: "met" if r["max_mm"] <= r["target_mm"] else "miss")
+
+    # 5. control comparison
+    progress(f"4/5 control comparison ({'full' if full else 'quick'} grid) on the simulator ...")
+    t = time.perf_counter()
+    control_dir = out / "control"
+    summary = compare(circuits if full else {main.name: main}, control_dir, quick=not full, conditions=conditions)
+    band_rows = json.loads((control_dir / "bands.json").read_text())
+    timings["control comparison"] = time.perf_counter() - t
+    report.heading("3. Position control: final error per strategy, in closed loop on the simulator")
+    report.paragraph("Each strategy drives the same moves (both directions, targets from other starts) at 5-31.5 "
+                     "MPa, with and without a load none of them was calibrated for; time-based control's speeds "
+                     "are measured at 20 MPa without load. Targets for the pressure-based controller: 95th "
+                     "percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
+    report.table(band_rows, {"strategy": "strategy", "band": "band", "n_runs": "runs",
+                             "p95_error_mm": "95th pct [mm]", "max_error_mm": "worst [mm]",
+                             "target_p95_mm": "target [mm]"}, 1,
+                 mark=lambda r: "met" if r["p95_error_mm"] <= r["target_p95_mm"] else "miss")
+    for png, caption in (("error_vs_pressure.png", "95th-percentile final error against supply pressure"),
+                         ("error_distribution.png", "every run's final error, per strategy"),
+                         ("trajectory.png", "one move, every strategy, with the valve-off points")):
+        if (control_dir / png).exists():
+            report.figure(control_dir / png, caption)
+    report.table(summary, {"strategy": "strategy", "supply_mpa": "supply [MPa]", "n_runs": "runs",
+                           "mean_error_mm": "mean [mm]", "p95_error_mm": "95th pct [mm]",
+                           "max_error_mm": "worst [mm]", "mean_time_s": "mean time [s]"}, 1)
+
+    # 6. the report
+    progress("5/5 writing the report ...")
+    timings["total"] = time.perf_counter() - t_start
+    report.heading("Run")
+    report.paragraph("Wall time per stage [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "note")
+    result = {"points": point_rows, "estimation": acc_rows, "control_bands": band_rows, "control": summary,
+              "timings_s": timings}
+    (out / "summary.json").write_text(json.dumps(result, indent=2))
+    result["report"] = str(report.write(out / "index.html"))
+    return result
+
+
+def format_summary(result: dict) -> str:
+    """The terminal summary: flow fit, stroke estimation and control, each against its target."""
+    lines = ["flow model from operating points (Eq. 32, |error| per point):"]
+    for pipe in dict.fromkeys(r["pipe"] for r in result["points"]):
+        for label, lo, hi, paper in (("below 10 MPa", 0.0, 10.0, "13 %, 20 % at single points"),
+                                     ("10 MPa and above", 10.0, 40.0, "5 %")):
+            sel = [r for r in result["points"] if r["pipe"] == pipe and lo <= r["p_in_mpa"] < hi]
+            if sel:
+                lines.append(f"  {pipe} p_in {label:16s}: {len(sel):2d} points, worst {max(r['error_pct'] for r in sel):.2f} %, "
+                             f"leave-one-out worst {max(r['loo_error_pct'] for r in sel):.2f} %  (paper: {paper})")
+    lines.append("")
+    lines.append("stroke estimation, every sample of unseen runs (half under an unknown 20 kN load):")
+    lines.append(accuracy.format_errors(result["estimation"]))
+    lines.append("")
+    lines.append("position control, final error (closed loop):")
+    lines.append(f"  {'strategy':26s} {'band':12s} {'runs':>4s} {'p95':>8s} {'worst':>8s} {'target':>7s}")
+    for b in result["control_bands"]:
+        ok = "met" if b["p95_error_mm"] <= b["target_p95_mm"] else "NOT met"
+        lines.append(f"  {b['strategy']:26s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
+                     f"{b['max_error_mm']:8.1f} {b['target_p95_mm']:7.0f}  {ok}")
+    t = result["timings_s"]
+    lines.append("")
+    lines.append(f"total {t['total']:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in t.items() if k != "total") + ")")
+    return "\n".join(lines)
+

@@ -140,3 +140,32 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     assert all(t["max_error_mm"] > p["max_error_mm"] for t, p in zip(timed, pressure))
     for name in ("runs.csv", "bands.json", "error_vs_pressure.png", "error_distribution.png", "trajectory.png"):
         assert (tmp_path / name).exists(), name
+
+
+def test_the_load_observer_brings_an_unknown_load_inside_the_target(dn20, tuned):
+    """0 -> 400 mm at 10 MPa against 20 kN that the calibration never saw: the plain
+    pressure-based controller stops about 20 mm short (the load takes 10 % of its flow); with
+    the load observer (the supply relation of the same calibration) within 1 % of the stroke."""
+    from hydrapos.control import run_moves
+
+    errors = {}
+    for observe in (False, True):
+        plant = Plant(dn20, supply_pressure=10e6, seed=11)
+        plant.run([Step(0, 0.5, external_force=20e3)])
+        ctl = PressureBased(tuned, 0.9, pipe="DN20", observe_load=observe)
+        r = run_moves(plant, ctl, 0.4, external_force=20e3, rest=1.0)[0]
+        assert r.status == "done"
+        errors[observe] = r.error
+    assert errors[False] < -15e-3
+    assert abs(errors[True]) < 9e-3
+
+
+def test_one_controller_drives_several_cylinders_at_once(dn20, tuned):
+    """Three circuits at 12, 20 and 28 MPa, one controller: each reaches its own target
+    (measured +1.8, -6.8 and +2.4 mm; within 1 % of the stroke and a little)."""
+    from hydrapos.control import run_moves
+
+    plant = Plant(dn20, n=3, supply_pressure=np.array([12e6, 20e6, 28e6]), x0=np.array([0.0, 0.8, 0.1]), seed=12)
+    results = run_moves(plant, PressureBased(tuned, 0.9, pipe="DN20", n=3), np.array([0.4, 0.3, 0.7]))
+    assert [r.status for r in results] == ["done"] * 3
+    assert all(abs(r.error) < 10e-3 for r in results), [r.error for r in results]

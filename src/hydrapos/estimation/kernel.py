@@ -20,8 +20,8 @@ from numba import njit
 N_PARAM = 39
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
- CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP, N_HOLD) = range(21)
-N_STATE = 21
+ CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP, N_HOLD, S_MOVE, D_LEVEL) = range(23)
+N_STATE = 23
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -73,6 +73,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
         have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
         load, load_ok, load_snap, t_snap, n_hold = st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD]
+        s_move, d_level = st[S_MOVE], st[D_LEVEL]
         for i in range(m):
             t = time[i]
             flag = 0
@@ -109,6 +110,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                     flag |= NO_HOLD_REFERENCE
                 c = c_new
                 t_move = 0.0
+                s_move = 0.0
+                d_level = 0.0
                 d_slow = 0.0
                 d_peak = 0.0
                 t_below = 0.0
@@ -147,10 +150,16 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                         # the load observer: where the move is steady (no command pending, past
                         # the opening transient, the drop near its level so not reaching a stop)
                         # the supply relation's flow corrects the load until the model agrees
-                        steady = raw == c and t_move > load_t0 and d >= load_frac * d_peak and d_slow >= load_frac * d_peak
+                        # the drop's level once the opening's ringing is over (the stop
+                        # detector's peak may come from that ringing)
+                        if t_move > load_t0 and d_slow > d_level:
+                            d_level = d_slow
+                        steady = (raw == c and t_move > load_t0 and d >= load_frac * d_level
+                                  and d_slow >= load_frac * d_level)
                         if observe and not steady:
                             # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                             # (the drop falls only after the pressures surge): take it back
+                            x += s_move * (load_ok - load)
                             load = load_ok
                             load_snap = load_ok
                             t_snap = 0.0
@@ -160,7 +169,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                                 load_ok = load_snap
                                 load_snap = load
                                 t_snap = 0.0
-                            drop = p_hold - pi
+                            # the filtered drop: the relation is concave, so noise on an
+                            # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
+                            drop = d_slow
                             q_s = 0.0
                             if drop > 0.0:
                                 q_s = 2.0 * drop / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * drop))
@@ -175,8 +186,17 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             # error sup_err moves the load by sup_err*drive/n, much at high pressure
                             r = load_sig / abs(gain * q)  # load_sig * n / drive
                             weight = r * r / (r * r + sup_err * sup_err)
-                            load += dt / (load_tau + dt) * (weight * (load + gain * (q - q_s)) - load)
-                            load = min(max(load, -load_max), load_max)
+                            new = load + dt / (load_tau + dt) * (weight * (load + gain * (q - q_s)) - load)
+                            new = min(max(new, -load_max), load_max)
+                            # what the move has integrated so far was with the old load: correct
+                            # it to the new one, to first order (s_move = dx/dload over the move)
+                            x += s_move * (new - load)
+                            load = new
+                            # the flow at this sample, with the new load
+                            if c > 0.0:
+                                q = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po)
+                            else:
+                                q = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po)
                         t_below = t_below + dt if below else 0.0
                         if d_peak > min_drop and t_below >= stop_hold:
                             target = stroke if c > 0.0 else 0.0
@@ -195,6 +215,13 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 if q > 0.0:
                     a_in = ain_e if c > 0.0 else ain_r
                     dx = q / a_in * dt
+                    if observe and good:  # the move's sensitivity of x to the load, dx/dload
+                        if c > 0.0:
+                            drive = ain_e * pi - aout_e * po - f_e - load
+                            s_move -= n_e * dx / drive
+                        else:
+                            drive = ain_r * pi - aout_r * po - f_r + load
+                            s_move -= n_r * dx / drive
                     x += dx if c > 0.0 else -dx
                     # a bias in the flow model accumulates: the uncertainty grows with |dx|,
                     # at the model's own rate, or at 100 % through a dropout
@@ -214,4 +241,5 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
         st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD] = load, load_ok, load_snap, t_snap, n_hold
+        st[S_MOVE], st[D_LEVEL] = s_move, d_level
     return -1

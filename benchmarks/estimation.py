@@ -32,6 +32,7 @@ import numpy as np
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
+from hydrapos.control.compare import TRAINING
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
@@ -41,11 +42,12 @@ from hydrapos.sim.plant import Plant
 
 def calibrate(circuit):
     """Operating points from sensor logs at 5, 12, 20, 31 MPa, delays from two sensor logs at
-    10 and 28 MPa; and self-calibration from the same bench logs without the sensor."""
+    10 and 28 MPa (the identification schedule the demo and `compare` use: two partial moves and
+    two full strokes); and self-calibration from the same bench logs without the sensor."""
     runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
     pts = points_from_logs([r.as_log() for _, _, _, r in runs], circuit, "DN20")
     cal = calibrate_points(pts, circuit).calibration
-    logs = [Plant(circuit, supply_pressure=p, seed=seed).run(accuracy.MOVES)[0].as_log(f"train-{p / 1e6:g}")
+    logs = [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}")
             for p, seed in ((10e6, 9), (28e6, 8))]
     tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
     selfcal = self_calibrate([r.as_log(displacement=False) for _, _, _, r in runs], circuit, "DN20")[0]

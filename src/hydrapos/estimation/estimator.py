@@ -64,21 +64,26 @@ class EstimatorSettings:
       drift linearly with the supply pressure (the hold level before the move) around
       ``delay_pressure``, as identified from logs at several pressures;
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
-      With it and ``observe_load`` (off by default: measured, it halves the error under an
-      unknown 15-30 kN load and doubles it without one; see the README) a load observer runs: where a move is steady (``load_min_time`` 0.5 s past its
-      start, when the supply line's ringing after the opening has died down to 1 % of the flow,
-      the supply drop above ``load_fraction`` 0.6 of its peak, so not running into a stop) the
-      load is corrected, at time constant ``load_tau`` 0.5 s (eight periods of the lines'
-      ringing), toward the load at which the cylinder model's flow equals the supply
-      relation's, shrunk toward no load as a Kalman gain weighs the two: the prior spread of
-      loads ``load_sigma`` 15 kN (an assumption: a support's loads within ±30 kN) against
-      what the supply relation's error ``supply_error`` (its fit's rms, at least 0.3 %) does to
-      the load, supply_error·drive/n — small at 5 MPa, large at 30 MPa, where a load matters
-      less to the flow. Bounded by ``load_max`` 300 kN, carried from move to move (a
-      support's load changes slowly);
+      With it and ``observe_load`` (off by default; the README has what it does to the
+      errors with and without a load) a load observer runs. Where a move is steady
+      (``load_min_time`` 0.5 s past its start, when the supply line's ringing after the
+      opening has died down to ~1 % of the flow; no command pending; the filtered supply drop
+      above ``load_fraction`` 0.6 of its level, so not running into a stop) each sample gives
+      the load at which the cylinder model's flow equals the supply relation's. A move's
+      samples (once there are 0.2 s of them) update the load as a Kalman filter would: the
+      prior (no load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within
+      about ±30 kN; then the last move's estimate, its variance grown by ``load_step`` 5 kN
+      per move) against the move's mean, whose variance is its scatter over independent
+      samples plus the supply relation's own error as a load, err·drive/n, with err from the
+      fit's rms ``supply_error`` (at least 0.3 %) and ``supply_drop_error`` 8 kPa absolute
+      (the hold level's and the fit's error at small drops). That error is small at 5 MPa
+      and large at 30 MPa, where a load matters less to the flow. The part of the move
+      already integrated is corrected to the new load (first order). Bounded by
+      ``load_max`` 300 kN;
     - ``tau_hold`` 0.5 s: the mean of the supply pressure at rest (0.1 MPa noise falls to
       0.002 MPa, 0.5 % of the smallest supply drop of the DN20 preset), read from
-      ``hold_settle`` 0.2 s after the valve closed (past the water hammer).
+      ``hold_settle`` 0.6 s after the valve closed: the water hammer in the supply line rings
+      for that long (±2 MPa at 0.1 s, 0.4 MPa at 0.25 s, 0.07 MPa at 0.4 s on the DN20 preset).
     """
 
     sigma_rel: float = 0.01
@@ -102,14 +107,15 @@ class EstimatorSettings:
     supply_a: float = 0.0  # the supply relation d = a·Q + b·Q·|Q| (calibration.supply); 0, 0: no observer
     supply_b: float = 0.0
     observe_load: bool = False
-    load_tau: float = 0.5
+    load_step: float = 5e3
     load_max: float = 300e3
     load_fraction: float = 0.6
     load_min_time: float = 0.5
     load_sigma: float = 15e3
     supply_error: float = 0.01
+    supply_drop_error: float = 8e3
     tau_hold: float = 0.5
-    hold_settle: float = 0.2
+    hold_settle: float = 0.6
 
 
 class StrokeEstimator:
@@ -164,12 +170,14 @@ class StrokeEstimator:
         self.prm[:, EK.DELAY_P_REF] = st.delay_pressure
         self.prm[:, EK.SUP_A] = st.supply_a
         self.prm[:, EK.SUP_B] = st.supply_b
-        self.prm[:, EK.LOAD_TAU] = st.load_tau if st.observe_load else 0.0
+        self.prm[:, EK.OBSERVE] = 1.0 if st.observe_load else 0.0
+        self.prm[:, EK.LOAD_STEP] = st.load_step
         self.prm[:, EK.LOAD_MAX] = st.load_max
         self.prm[:, EK.LOAD_FRAC] = st.load_fraction
         self.prm[:, EK.LOAD_MIN_TIME] = st.load_min_time
         self.prm[:, EK.LOAD_SIGMA] = st.load_sigma
         self.prm[:, EK.SUP_ERR] = st.supply_error
+        self.prm[:, EK.SUP_DROP_ERR] = st.supply_drop_error
         self.prm[:, EK.TAU_HOLD] = st.tau_hold
         self.prm[:, EK.HOLD_SETTLE] = st.hold_settle
         self.state = np.zeros((self.n, EK.N_STATE))

@@ -15,20 +15,38 @@ from numba import njit
 # parameter columns
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
- DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, LOAD_TAU, LOAD_MAX,
- TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR) = range(39)
-N_PARAM = 39
+ DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
+ TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR) = range(41)
+N_PARAM = 41
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
- CMD_RAW, T_CHANGE, LOAD, LOAD_OK, LOAD_SNAP, T_SNAP, N_HOLD, S_MOVE, D_LEVEL) = range(23)
-N_STATE = 23
+ CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
+ ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2) = range(33)
+N_STATE = 33
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
 AT_A_STOP = 4  # resting at a stop since it was detected
 STALLED = 8  # flow stopped far from any stop (a stall or a load): not re-zeroed
 NO_HOLD_REFERENCE = 16  # a move began without a hold before it: no stop detection
-SNAPSHOT = 0.1  # s: the load observer commits what it learnt this long after
+SNAPSHOT = 0.1  # s: the load observer keeps what it learnt only this long after
+T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independent (2 x 70 ms)
+MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its scatter is known)
+
+
+@njit(cache=True, inline="always")
+def _posterior(prior, var, n, s, ss, dt, bias2):
+    """The load after a move's evidence: ``n`` samples of the load at which the cylinder model
+    and the supply relation agree (sum ``s``, sum of squares ``ss``), their mean weighed
+    against the prior (mean ``prior``, variance ``var``) by the evidence's variance: the
+    scatter over the independent samples (one per T_CORR) plus the supply relation's bias."""
+    if n * dt < MIN_EVIDENCE:
+        return prior, var
+    m = s / n
+    scatter = max(ss / n - m * m, 0.0) / max(n * dt / T_CORR, 1.0)
+    r = scatter + bias2
+    k = var / (var + r)
+    return prior + k * (m - prior), var * r / (var + r)
 
 
 @njit(cache=True, inline="always")
@@ -64,15 +82,17 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
         s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
         p_ref = pr[DELAY_P_REF]
-        sup_a, sup_b, load_tau, load_max = pr[SUP_A], pr[SUP_B], pr[LOAD_TAU], pr[LOAD_MAX]
+        sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
         tau_hold, hold_settle, load_frac, load_t0 = pr[TAU_HOLD], pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
-        load_sig, sup_err = pr[LOAD_SIGMA], pr[SUP_ERR]
-        observe = sup_a + sup_b > 0.0 and load_tau > 0.0
+        load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
+        observe = sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
         st = state[j]
         x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
         d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
         have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
-        load, load_ok, load_snap, t_snap, n_hold = st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD]
+        load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
+        if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
+            st[LOAD_VAR] = load_sig * load_sig
         s_move, d_level = st[S_MOVE], st[D_LEVEL]
         for i in range(m):
             t = time[i]
@@ -108,10 +128,18 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
             if c_new != c:  # a new effective command: a new move (or a hold)
                 if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
                     flag |= NO_HOLD_REFERENCE
+                if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
+                    post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
+                                           st[BIAS2])
+                    st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
+                    load = post
+                    for col in range(ACC_N, BIAS2 + 1):
+                        st[col] = 0.0
                 c = c_new
                 t_move = 0.0
                 s_move = 0.0
                 d_level = 0.0
+                t_snap = 0.0
                 d_slow = 0.0
                 d_peak = 0.0
                 t_below = 0.0
@@ -156,38 +184,46 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             d_level = d_slow
                         steady = (raw == c and t_move > load_t0 and d >= load_frac * d_level
                                   and d_slow >= load_frac * d_level)
-                        if observe and not steady:
+                        if observe and not steady and st[ACC_N] > st[OK_N]:
                             # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                             # (the drop falls only after the pressures surge): take it back
-                            x += s_move * (load_ok - load)
-                            load = load_ok
-                            load_snap = load_ok
+                            st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
+                            st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
                             t_snap = 0.0
+                            new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
+                                                dt, st[BIAS2])
+                            x += s_move * (new - load)
+                            load = new
                         if observe and q > 0.0 and steady:
                             t_snap += dt
-                            if t_snap >= SNAPSHOT:  # commit with a lag of one to two snapshots
-                                load_ok = load_snap
-                                load_snap = load
+                            if t_snap >= SNAPSHOT:  # keep with a lag of one to two snapshots
+                                st[OK_N], st[OK_S], st[OK_SS] = st[SNAP_N], st[SNAP_S], st[SNAP_SS]
+                                st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[ACC_N], st[ACC_S], st[ACC_SS]
                                 t_snap = 0.0
                             # the filtered drop: the relation is concave, so noise on an
                             # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
-                            drop = d_slow
-                            q_s = 0.0
-                            if drop > 0.0:
-                                q_s = 2.0 * drop / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * drop))
+                            q_s = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
                             if c > 0.0:
                                 drive = ain_e * pi - aout_e * po - f_e - load
                                 gain = drive / (n_e * q)
+                                n_exp = n_e
                             else:
                                 drive = ain_r * pi - aout_r * po - f_r + load
                                 gain = -drive / (n_r * q)
-                            # the load that makes the two agree, weighed against the prior (no
-                            # load, spread load_sig) as a Kalman gain would: the supply relation's
-                            # error sup_err moves the load by sup_err*drive/n, much at high pressure
-                            r = load_sig / abs(gain * q)  # load_sig * n / drive
-                            weight = r * r / (r * r + sup_err * sup_err)
-                            new = load + dt / (load_tau + dt) * (weight * (load + gain * (q - q_s)) - load)
-                            new = min(max(new, -load_max), load_max)
+                                n_exp = n_r
+                            # the load at which the model's flow equals the supply relation's
+                            # (Newton from the current one), and the relation's error as a load:
+                            # sup_err moves it by sup_err*drive/n, much more at 30 than at 5 MPa
+                            implied = min(max(load + gain * (q - q_s), -load_max), load_max)
+                            st[ACC_N] += 1.0
+                            st[ACC_S] += implied
+                            st[ACC_SS] += implied * implied
+                            # relative error of the relation, and its absolute error at small drops
+                            rel = sup_err * sup_err + (drop_err / max(d_slow, drop_err)) ** 2
+                            b = math.sqrt(rel) * drive / n_exp
+                            st[BIAS2] = b * b
+                            new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
+                                                dt, st[BIAS2])
                             # what the move has integrated so far was with the old load: correct
                             # it to the new one, to first order (s_move = dx/dload over the move)
                             x += s_move * (new - load)
@@ -203,7 +239,6 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
                                 x = target
                                 sig = stop_sig
-                                load = load_ok
                                 at_stop = 1.0
                                 flag |= STOP_DETECTED
                                 q = 0.0
@@ -240,6 +275,6 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
         st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
-        st[LOAD], st[LOAD_OK], st[LOAD_SNAP], st[T_SNAP], st[N_HOLD] = load, load_ok, load_snap, t_snap, n_hold
+        st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
         st[S_MOVE], st[D_LEVEL] = s_move, d_level
     return -1

@@ -71,13 +71,33 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
     code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "-o", str(tmp_path / "self.toml")])
     out, err = capsys.readouterr()
     assert code == 0, err
-    assert "from 3 full strokes" in out and (tmp_path / "self.toml").exists()
+    assert "from 3 full strokes" in out and "supply relation" in out and (tmp_path / "self.toml").exists()
     code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
     import json
 
     assert len(json.loads(out)) == 9
+    code = main(["estimate", paths[1], "--calibration", str(tmp_path / "self.toml"), "--pipe", "DN20",
+                 "-o", str(tmp_path / "est.csv"), "--observe-load"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    import pandas as pd
+
+    est = pd.read_csv(tmp_path / "est.csv")
+    assert "load_est_kn" in est and abs(est["load_est_kn"].iloc[-1]) < 10.0  # these runs had no load
+
+
+def test_observe_load_needs_a_supply_relation(tmp_path, capsys, dn20, runs):
+    from dataclasses import replace
+
+    cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
+    replace(cal, supply=None).save(tmp_path / "plain.toml")
+    log = str(runs[0].to_parquet(tmp_path / "run.parquet"))
+    code = main(["estimate", log, "--calibration", str(tmp_path / "plain.toml"), "-o", str(tmp_path / "e.csv"),
+                 "--observe-load"])
+    _, err = capsys.readouterr()
+    assert code == 2 and "needs a supply relation" in err and len(err.strip().splitlines()) == 1
 
 
 def _supply_truth(circuit, q):

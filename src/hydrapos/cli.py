@@ -282,6 +282,10 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
             sig = f" +/- {m.force_sigma / 1e3:.2f}" if m.force_sigma else " (assumed)"
             click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
                        f"F = {m.force / 1e3:.2f}{sig} kN")
+        if cal.supply is not None:
+            from hydrapos.calibration.supply import describe_supply
+
+            click.echo(describe_supply(cal.supply).replace(" moves:", " full strokes:"))
     else:
         fit = calibrate_points(points_from_logs(data, circuit, pipe), circuit)
         cal = fit.calibration
@@ -333,23 +337,31 @@ def calibrate_delays(logs, cal_file, output, pipe, preset, params_file):
 @circuit_options
 @click.option("--cylinder", help="Which cylinder, when the log holds several.")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Draw estimate against sensor (PNG).")
-def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot):
+@click.option("--observe-load", is_flag=True, help="Estimate an unknown load as the moves go (needs the calibration's "
+              "supply relation, from `calibrate logs`).")
+def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, observe_load):
     """Estimate the stroke of a LOG (shared/DATA.md section 1) from its inlet and return
-    pressure: stroke, flow, uncertainty and fault flags per sample."""
+    pressure: stroke, flow, uncertainty, estimated load and fault flags per sample."""
     import pandas as pd
 
     from hydrapos.calibration.model import Calibration
-    from hydrapos.estimation import FLAGS, StrokeEstimator
+    from hydrapos.estimation import FLAGS, EstimatorSettings, StrokeEstimator
     from hydrapos.io import read_log
 
     if output.suffix not in (".parquet", ".csv"):
         raise click.BadParameter(f"{output}: the estimate must end in .parquet or .csv", param_hint="-o")
     data = read_log(log, cylinder=cylinder)
     circuit = pick_circuit(preset, params_file)
-    est = StrokeEstimator.from_calibration(Calibration.load(cal_file), circuit.cylinder.stroke, pipe=pipe)
+    cal = Calibration.load(cal_file)
+    if observe_load and cal.supply is None:
+        raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "
+                               "calibration has not got; calibrate from logs (`hydrapos calibrate logs`)")
+    est = StrokeEstimator.from_calibration(cal, circuit.cylinder.stroke, pipe=pipe,
+                                           settings=EstimatorSettings(observe_load=observe_load))
     o = est.update(data.time, data.valve_cmd, data.channels["p_in"], data.channels["p_out"])
     df = pd.DataFrame({"time_s": data.time, "valve_cmd": data.valve_cmd, "x_est_mm": o["x"] * 1e3,
-                       "sigma_mm": o["sigma"] * 1e3, "flow_est_lpm": o["flow"] * 60000, "flags": o["flags"]})
+                       "sigma_mm": o["sigma"] * 1e3, "flow_est_lpm": o["flow"] * 60000,
+                       "load_est_kn": o["load"] / 1e3, "flags": o["flags"]})
     for name, bit in FLAGS.items():
         df[f"flag_{name}"] = (o["flags"] & bit) > 0
     if "x" in data.channels:

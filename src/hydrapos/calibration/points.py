@@ -146,6 +146,8 @@ def format_table(fit: PointFit) -> str:
         lines.append(f"  {m.pipe:6s} {m.direction:8s} {m.form:8s} F = {m.force / 1e3:7.2f} +/- {m.force_sigma / 1e3:.2f} kN"
                      f"  n = {m.exponent:.4f} +/- {m.exponent_sigma:.4f}  rms {m.rms_error_pct:.2f} %  "
                      f"LOO rms {m.loo_rms_error_pct:.2f} %")
+    if fit.calibration.supply is not None:
+        lines.append(describe_supply(fit.calibration.supply))
     return "\n".join(lines)
 
 

@@ -41,7 +41,14 @@ def test_pressure_based_beats_time_based_away_from_its_calibration(dn20, tuned, 
 
 
 def test_sensor_feedback_reaches_its_target(dn20):
-    r = run_move(Plant(dn20, supply_pressure=20e6, seed=3), SensorFeedback(0.9, run_on_time=0.1), 0.5)
+    """Its lead identified from one sensor log (18 MPa): 124 ms extending, the true run-on
+    of the loop's own move (measured 125 ms); then within 5 mm at 20 MPa."""
+    from hydrapos.calibration.delays import identify_run_on
+    from hydrapos.control.compare import TRAINING
+
+    run_on = identify_run_on([Plant(dn20, supply_pressure=18e6, seed=9).run(TRAINING)[0].as_log()])
+    assert run_on[1] == pytest.approx(0.125, abs=0.01)
+    r = run_move(Plant(dn20, supply_pressure=20e6, seed=3), SensorFeedback(0.9, run_on_time=run_on[1]), 0.5)
     assert r.status == "done" and abs(r.error) < 5e-3 and r.switchings == 1
 
 

@@ -109,12 +109,16 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     return delays, float(max(rms_e, rms_r))
 
 
+MIN_SPEED = 0.01  # m/s: slower than this before the off command, the piston was not moving
+
+
 def identify_run_on(logs: list[Log], min_move: float = 0.5) -> dict[int, float]:
     """How long each direction runs on after the valve is switched off, from a displacement
     sensor: for every move of at least ``min_move`` seconds that the valve ended (not a stop),
     the distance travelled after the off command (to the mean position 0.3-0.5 s later) over
-    the speed just before it (a 10 ms line). Median per direction (+1, −1), in seconds — the
-    lead a sensor-feedback cut-off needs."""
+    the speed just before it, both from a line through the last 100 ms of the move (a single
+    sample and a 10 ms slope are too noisy with the Table 2 sensor). Median per direction
+    (+1, −1), in seconds — the lead a sensor-feedback cut-off needs."""
     found: dict[int, list[float]] = {1: [], -1: []}
     for log in logs:
         x, cmd, t = log.channels["x"], log.valve_cmd, log.time
@@ -124,14 +128,14 @@ def identify_run_on(logs: list[Log], min_move: float = 0.5) -> dict[int, float]:
             begin = np.flatnonzero(cmd[:i] != d)
             if (i - (begin[-1] + 1 if begin.size else 0)) < min_move * rate:
                 continue
-            fit = slice(i - int(0.01 * rate), i)
+            fit = slice(i - int(0.1 * rate), i)
             rest = slice(i + int(0.3 * rate), i + int(0.5 * rate))
             if rest.stop > len(x) or (cmd[i:rest.stop] != 0).any():
                 continue
-            v = np.polyfit(t[fit], x[fit], 1)[0]
-            if v * d <= 0:
+            v, x_off = np.polyfit(t[fit] - t[i], x[fit], 1)  # the steady motion up to the command
+            if v * d < MIN_SPEED:  # resting at a stop (or not moving): nothing runs on
                 continue
-            found[d].append(float((np.nanmean(x[rest]) - x[i]) / v))
+            found[d].append(float((np.nanmean(x[rest]) - x_off) / v))
     if not found[1] and not found[-1]:
         raise CalibrationError("no move ended by the valve (not a stop) of at least "
                                f"{min_move:g} s in the logs: the run-on cannot be identified")

@@ -6,7 +6,8 @@ time-based controller's calibration (20 MPa, no load) except by chance. The pres
 controllers are calibrated once per circuit (pipe layout and valve), on simulated bench
 logs with a displacement sensor at four pressures (flow models, the supply relation) and one
 sensor log at 18 MPa (the valve's delays; the sensor-feedback controller's run-on from the
-same log). No load is applied during calibration: every load in the grid is unknown to them.
+same log), and one more at 15 kN (how the run-on changes with the load, for the controller
+with the load observer). No load of the grid is a load of calibration.
 
 ``quick`` (what the demo and the tests run) is the preset's circuit, two moves and loads 0 and
 20 kN at six pressures; the full grid adds DN10, valve response times 30-150 ms, more moves,
@@ -89,11 +90,16 @@ class Tuning:
     calibration: Calibration
     speeds: tuple[float, float]  # time-based: extend, retract at REFERENCE_MPA [m/s]
     run_on: dict[int, float]  # sensor feedback: identified run-on per direction [s]
+    run_on_per_load: tuple[float, float]  # the run-on's change with the load, extend / retract [s/N]
+
+
+TRAINING_LOAD = 15e3  # N: the second identification log's load (none of the grid's loads)
 
 
 def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     """Bench logs with a displacement sensor at four pressures (flow models and the supply
-    relation), then one sensor log at 18 MPa (the valve's delays and the run-on)."""
+    relation), then one sensor log at 18 MPa (the valve's delays and the run-on) and one more
+    under a 15 kN load (how the run-on changes with the load)."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
 
     runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE)[0]
@@ -103,7 +109,12 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     cal = identify_delays([train], cal, circuit.cylinder.stroke, pipe)[0]
     ref = REFERENCE_MPA * 1e6
     speeds = tuple(abs(float(solve(circuit, d, ref, 0.05e6).speed)) for d in ("extend", "retract"))
-    return Tuning(cal, speeds, identify_run_on([train]))
+    loaded = Plant(circuit, supply_pressure=18e6, seed=10).run(
+        [dataclasses.replace(s, external_force=TRAINING_LOAD) for s in TRAINING])[0].as_log()
+    run_on, run_on_loaded = identify_run_on([train]), identify_run_on([loaded])
+    per_load = tuple((run_on_loaded[d] - run_on[d]) / TRAINING_LOAD if d in run_on and d in run_on_loaded else 0.0
+                     for d in (1, -1))
+    return Tuning(cal, speeds, run_on, per_load)
 
 
 def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int):
@@ -113,7 +124,8 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
     if strategy == "pressure-based":
         return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n)
     if strategy == "pressure + load observer":
-        return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n, observe_load=True)
+        return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n, observe_load=True,
+                             run_on_per_load=tuning.run_on_per_load)
     if strategy == "sensor-feedback":
         return SensorFeedback(stroke, tuning.run_on.get(1, 0.05), run_on_retract=tuning.run_on.get(-1), n=n)
     raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")

@@ -10,7 +10,8 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
   calibrated at one reference pressure.
 - :class:`PressureBased` — the paper's method: the stroke estimated from inlet and return
   pressure, the valve off when the estimate plus the predicted run-on (estimated speed × the
-  identified off delay) reaches the target.
+  identified off delay, corrected for the estimated load where the load observer runs)
+  reaches the target.
 - :class:`SensorFeedback` — the same cut-off on a displacement sensor.
 
 Safety in every one (:class:`Controller`): one command per cylinder (never both solenoids); a
@@ -154,12 +155,13 @@ class PressureBased(_CutOff):
     ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed)."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
-                 observe_load: bool = False, **kw):
+                 observe_load: bool = False, run_on_per_load: tuple[float, float] = (0.0, 0.0), **kw):
         n = kw.get("n", 1)
         settings = EstimatorSettings(observe_load=observe_load)
         self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, settings=settings)
         st = self.estimator.settings
         super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
+        self.run_on_per_load = run_on_per_load  # s/N, extending and retracting
         self._x = np.zeros(n)
         self._v = np.zeros(n)
 
@@ -181,14 +183,24 @@ class PressureBased(_CutOff):
     def _position_speed(self, time, measured):
         return self._x, self._v
 
+    def _should_stop(self, time, measured):
+        # the run-on grows with a load that helps the motion and shrinks with one against it
+        # (identified from sensor logs at two loads); the load is the estimator's
+        load = self.estimator.state[:, EK.LOAD]
+        slope = np.where(self.direction >= 0, self.run_on_per_load[0], self.run_on_per_load[1])
+        run_on = np.where(self.direction >= 0, self.run_on[0], self.run_on[1]) + slope * load
+        return (self._x + self._v * np.maximum(run_on, 0.0) - self.target) * self.direction >= 0.0
+
 
 class SensorFeedback(_CutOff):
     """The same cut-off on a displacement sensor (the reference a sensor-equipped cylinder
-    gives): position and speed from a 10 ms least-squares line through the sensor."""
+    gives): position and speed from a 50 ms least-squares line through the sensor (over 10 ms
+    the laser's noise makes the speed 20 % noisy, and the first noisy prediction past the
+    target stops the valve early)."""
 
     channels = ("x",)
 
-    def __init__(self, stroke: float, run_on_time: float, window: int = 20, **kw):
+    def __init__(self, stroke: float, run_on_time: float, window: int = 100, **kw):
         super().__init__(stroke, run_on_time, **kw)
         self.window = window
         self._begin()

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, nnls
 
 from hydrapos.calibration.model import CalibrationError
 
@@ -39,6 +39,10 @@ class SupplyModel:
     b_sigma: float = 0.0
     n_points: int = 0
     rms_error_pct: float = float("nan")
+    #: the scatter of the drops about the fit, split as sqrt(drop_sigma² + (rel_sigma·d)²):
+    #: an absolute part (the hold level's noise, Pa) and a relative one (NaN: not fitted)
+    drop_sigma: float = float("nan")
+    rel_sigma: float = float("nan")
 
     def drop(self, flow):
         """Supply drop [Pa] at inflow ``flow`` [m³/s]."""
@@ -55,14 +59,16 @@ class SupplyModel:
     def to_table(self) -> dict:
         return {"form": "p_hold - p_in = a*Q + b*Q*|Q|, SI", "a_si": self.a, "b_si": self.b,
                 "a_sigma_si": self.a_sigma, "b_sigma_si": self.b_sigma, "n_points": self.n_points,
-                "rms_error_pct": self.rms_error_pct}
+                "rms_error_pct": self.rms_error_pct, "drop_sigma_kpa": self.drop_sigma / 1e3,
+                "rel_sigma_pct": 100.0 * self.rel_sigma}
 
     @classmethod
     def from_table(cls, t: dict, where: str) -> "SupplyModel":
         try:
             m = cls(float(t["a_si"]), float(t["b_si"]), float(t.get("a_sigma_si", 0.0)),
                     float(t.get("b_sigma_si", 0.0)), int(t.get("n_points", 0)),
-                    float(t.get("rms_error_pct", "nan")))
+                    float(t.get("rms_error_pct", "nan")), float(t.get("drop_sigma_kpa", "nan")) * 1e3,
+                    float(t.get("rel_sigma_pct", "nan")) / 100.0)
         except KeyError as e:
             raise CalibrationError(f"{where}: [supply]: missing field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
@@ -103,7 +109,10 @@ def fit_supply_points(drop, flow) -> SupplyModel:
                         bounds=([0.0, 0.0], [np.inf, np.inf]))
     a, b = (float(v) for v in res.x)
     sa, sb = _standard_errors(basis, res.fun)
-    return SupplyModel(a, b, sa, sb, int(ok.sum()), 100.0 * float(np.sqrt(np.mean(res.fun**2))))
+    # the residuals' size against the drop: r² = σ_abs² + σ_rel²·d² (non-negative least squares)
+    (var_abs, var_rel), _ = nnls(np.column_stack([np.ones(len(d)), d * d]), (res.fun * d) ** 2)
+    return SupplyModel(a, b, sa, sb, int(ok.sum()), 100.0 * float(np.sqrt(np.mean(res.fun**2))),
+                       float(np.sqrt(var_abs)), float(np.sqrt(var_rel)))
 
 
 def fit_supply_strokes(strokes, volumes) -> SupplyModel:

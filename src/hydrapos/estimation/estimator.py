@@ -200,8 +200,13 @@ class StrokeEstimator:
             settings = replace(settings, **calibration.delays)
         if calibration.supply is not None:
             sup = calibration.supply
-            err = sup.rms_error_pct / 100.0 if np.isfinite(sup.rms_error_pct) else settings.supply_error
-            settings = replace(settings, supply_a=sup.a, supply_b=sup.b, supply_error=max(err, 0.003))
+            err, drop_err = settings.supply_error, settings.supply_drop_error
+            if np.isfinite(sup.rel_sigma) and np.isfinite(sup.drop_sigma):  # the fit's own error model
+                err, drop_err = sup.rel_sigma, max(sup.drop_sigma, 2e3)
+            elif np.isfinite(sup.rms_error_pct):
+                err = sup.rms_error_pct / 100.0
+            settings = replace(settings, supply_a=sup.a, supply_b=sup.b, supply_error=max(err, 0.003),
+                               supply_drop_error=drop_err)
         return cls(ext, ret, stroke, settings=settings, **kw)
 
     def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:

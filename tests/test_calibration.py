@@ -80,8 +80,8 @@ def test_supply_relation_round_trips_through_toml(tmp_path, dn20):
     from hydrapos.calibration.supply import SupplyModel
 
     path = _points_csv(tmp_path / "p.csv", TRUE, [5, 10, 15, 20, 25, 30], noise=0.002)
-    cal = replace(calibrate_points(read_points(path), dn20).calibration, supply=SupplyModel(1.5e8, 2e10, n_points=4, rms_error_pct=0.8,
-                                                                                            drop_sigma=5e3, rel_sigma=0.004))
+    supply = SupplyModel(1.5e8, 2e10, n_points=4, rms_error_pct=0.8, drop_sigma=5e3, rel_sigma=0.004)
+    cal = replace(calibrate_points(read_points(path), dn20).calibration, supply=supply)
     cal.save(tmp_path / "cal.toml")
     assert Calibration.load(tmp_path / "cal.toml").supply == cal.supply
     (tmp_path / "bad.toml").write_text((tmp_path / "cal.toml").read_text().replace("a_si = ", "a_si = -"))

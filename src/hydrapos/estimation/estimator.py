@@ -74,9 +74,10 @@ class EstimatorSettings:
       prior (no load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within
       about ±30 kN; then the last move's estimate, its variance grown by ``load_step`` 5 kN
       per move) against the move's mean, whose variance is its scatter over independent
-      samples plus the supply relation's own error as a load, err·drive/n, with err from the
-      fit's rms ``supply_error`` (at least 0.3 %) and ``supply_drop_error`` 8 kPa absolute
-      (the hold level's and the fit's error at small drops). That error is small at 5 MPa
+      samples plus the supply relation's own error as a load, err·drive/n, err² = rel² +
+      (abs/d)²: the fit's own error model where it has one (``SupplyModel.rel_sigma`` at least
+      0.3 %, ``drop_sigma`` at least 2 kPa), else ``supply_error`` 1 % and
+      ``supply_drop_error`` 8 kPa (the hold level's and the fit's error at small drops). That error is small at 5 MPa
       and large at 30 MPa, where a load matters less to the flow. The part of the move
       already integrated is corrected to the new load (first order). Bounded by
       ``load_max`` 300 kN;

@@ -81,12 +81,13 @@ class Controller:
             same = v == self._last[ch]
             self._same[ch] = np.where(same, self._same[ch] + 1, 0)
             self._last[ch] = v.copy()
-            for i in np.flatnonzero(found == ""):
+            bad = ~np.isfinite(v) | ~((v >= lo) & (v <= hi)) | (self._same[ch] >= FROZEN_SAMPLES)
+            for i in np.flatnonzero(bad & (found == "")):  # the words only where something is wrong
                 if not np.isfinite(v[i]):
                     found[i] = f"{ch} is NaN"
                 elif not lo <= v[i] <= hi:
                     found[i] = f"{ch} = {v[i]:g} is out of range"
-                elif self._same[ch][i] >= FROZEN_SAMPLES:
+                else:
                     found[i] = f"{ch} is frozen at {v[i]:g}"
         return found
 

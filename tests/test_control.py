@@ -176,3 +176,27 @@ def test_one_controller_drives_several_cylinders_at_once(dn20, tuned):
     results = run_moves(plant, PressureBased(tuned, 0.9, pipe="DN20", n=3), np.array([0.4, 0.3, 0.7]))
     assert [r.status for r in results] == ["done"] * 3
     assert all(abs(r.error) < 10e-3 for r in results), [r.error for r in results]
+
+
+def test_a_return_at_tank_pressure_is_not_a_frozen_sensor(dn10):
+    """DN10's return reads exactly 0 for long stretches (the sensor clips at 0): not a fault.
+    (The full grid's first run faulted 26 DN10 moves on it.)"""
+    c = TimeBased(0.9, 0.05, 0.05)
+    c.channels = ("p_in", "p_out")
+    c.start(0.4, 0.0)
+    for k in range(200):
+        cmd = c.command(k * 5e-4, 1, {"p_in": [20e6 + k], "p_out": [0.0]})
+    assert list(cmd) == [1] and c.status[0] == "moving"
+    for k in range(200, 260):
+        cmd = c.command(k * 5e-4, 1, {"p_in": [20.5e6], "p_out": [0.0]})  # p_in frozen: a fault
+    assert list(cmd) == [0] and "p_in is frozen" in c.fault[0]
+
+
+def test_sensor_feedback_does_not_stop_on_its_first_noisy_samples(dn20):
+    """0 -> 100 mm under 30 kN: a line through 3 noisy samples once gave 0.5 m/s and stopped the
+    valve after 1 ms (the full grid's first run); the slope waits for its 50 ms window. Measured:
+    5.4 mm short after 0.62 s (the load shortens the run-on it identified without load)."""
+    plant = Plant(dn20, supply_pressure=15e6, seed=1)
+    plant.run([Step(0, 0.5, external_force=30e3)])
+    r = run_move(plant, SensorFeedback(0.9, run_on_time=0.124), 0.1, external_force=30e3)
+    assert r.time_to_target > 0.3 and abs(r.error) < 18e-3

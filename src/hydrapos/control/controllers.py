@@ -15,8 +15,8 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
 - :class:`SensorFeedback` — the same cut-off on a displacement sensor.
 
 Safety in every one (:class:`Controller`): one command per cylinder (never both solenoids); a
-maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen for 25 ms)
-de-energises that valve and latches its ``fault``; a target short of a stop is never driven
+maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen for 25 ms away
+from 0, where a sensor clips a tank pressure) de-energises that valve and latches its ``fault``; a target short of a stop is never driven
 into (targets must lie inside the stroke, and every cut-off aims at the target).
 """
 
@@ -81,7 +81,10 @@ class Controller:
             same = v == self._last[ch]
             self._same[ch] = np.where(same, self._same[ch] + 1, 0)
             self._last[ch] = v.copy()
-            bad = ~np.isfinite(v) | ~((v >= lo) & (v <= hi)) | (self._same[ch] >= FROZEN_SAMPLES)
+            # a reading pinned at 0 is a return at tank pressure clipped by the sensor, not a frozen
+            # sensor (the full grid's DN10 runs faulted on it)
+            frozen = (self._same[ch] >= FROZEN_SAMPLES) & (v != 0.0)
+            bad = ~np.isfinite(v) | ~((v >= lo) & (v <= hi)) | frozen
             for i in np.flatnonzero(bad & (found == "")):  # the words only where something is wrong
                 if not np.isfinite(v[i]):
                     found[i] = f"{ch} is NaN"
@@ -219,7 +222,7 @@ class SensorFeedback(_CutOff):
 
     def _position_speed(self, time, measured):
         x_now = np.asarray(measured["x"], dtype=float)
-        if self._k < 3:
+        if self._k < self.window:  # a slope over a few noisy samples would stop the valve at once
             return x_now, np.zeros(self.n)
         m = min(self._k, self.window)
         t = self._t[:m] - time

@@ -382,12 +382,9 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
 
 
 def _plot_estimate(df, path, title):
-    import matplotlib
+    from hydrapos.report.figures import pyplot, save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, ax = pyplot().subplots(2, 1, figsize=(9, 6), sharex=True)
     t = df["time_s"]
     if "x_sensor_mm" in df:
         ax[0].plot(t, df["x_sensor_mm"], color="0.6", lw=0.6, label="displacement sensor")
@@ -407,9 +404,7 @@ def _plot_estimate(df, path, title):
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 @cli.command("compare")

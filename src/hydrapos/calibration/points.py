@@ -155,18 +155,16 @@ def write_report(fit: PointFit, out) -> list:
     """The table as CSV and a measured-against-fitted figure (the paper's Fig. 13) in ``out``."""
     from pathlib import Path
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import pandas as pd
+
+    from hydrapos.report.figures import pyplot, save
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = pd.DataFrame(fit.rows)
     csv = out / "points_fit.csv"
     table.to_csv(csv, index=False, float_format="%.4f")
-    fig, ax = plt.subplots(1, 2, figsize=(12, 5))
+    fig, ax = pyplot().subplots(1, 2, figsize=(12, 5))
     for (pipe, direction), sub in table.groupby(["pipe", "direction"], sort=False):
         ax[0].plot(sub["flow_lpm"], sub["fitted_lpm"], "o", label=f"{pipe} {direction}")
         ax[1].plot(sub["p_in_mpa"], sub["error_pct"], "o-", label=f"{pipe} {direction} fit")
@@ -181,8 +179,4 @@ def write_report(fit: PointFit, out) -> list:
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
     fig.suptitle("calibration from operating points")
-    fig.tight_layout()
-    png = out / "points_fit.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return [csv, png]
+    return [csv, save(fig, out / "points_fit.png")]

@@ -35,6 +35,7 @@ from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBase
 from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
 from hydrapos.physics.operating_point import solve
+from hydrapos.report.figures import pyplot, save
 from hydrapos.sim.plant import Plant, Step
 
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
@@ -62,11 +63,6 @@ def with_valve_response(circuit: Circuit, response: float) -> Circuit:
     valve = dataclasses.replace(v, dead_time=v.dead_time * f, opening_time=v.opening_time * f,
                                 closing_time=v.closing_time * f)
     return dataclasses.replace(circuit, name=f"{circuit.name}-valve{response * 1e3:g}ms", valve=valve)
-
-
-def pipe_label(circuit: Circuit) -> str:
-    """The pipe layout's name in calibrations: DN of the connecting hoses."""
-    return f"DN{circuit.pipe_c2.diameter * 1e3:.0f}"
 
 
 def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:
@@ -135,7 +131,7 @@ def run_group(args) -> tuple[list[dict], dict]:
     """One strategy on conditions that share a circuit and a seed, all at once (a worker's
     unit of work); the rows, and the moves of the conditions in ``keep``."""
     strategy, circuit, conds, tuning, keep = args
-    pipe = pipe_label(circuit)
+    pipe = circuit.pipe_label
     loads = np.array([c.load_kn * 1e3 for c in conds])
     plant = Plant(circuit, n=len(conds), supply_pressure=np.array([c.supply_mpa * 1e6 for c in conds]),
                   x0=np.array([c.x0_mm * 1e-3 for c in conds]), seed=conds[0].seed)
@@ -175,9 +171,8 @@ def bands(rows: list[dict]) -> list[dict]:
     counts in the upper band): 95th percentile and worst final error."""
     out = []
     for strategy in dict.fromkeys(r["strategy"] for r in rows):
-        for band, (lo, hi), target in (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, 31.5), 9.0)):
-            e = np.array([r["abs_error_mm"] for r in rows if r["strategy"] == strategy
-                          and lo <= r["supply_mpa"] <= hi and not (band == "5-10 MPa" and r["supply_mpa"] == 10.0)])
+        for band, (lo, hi), target in (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, np.inf), 9.0)):
+            e = np.array([r["abs_error_mm"] for r in rows if r["strategy"] == strategy and lo <= r["supply_mpa"] < hi])
             if e.size:
                 out.append({"strategy": strategy, "band": band, "n_runs": int(e.size),
                             "p95_error_mm": float(np.percentile(e, 95)), "max_error_mm": float(e.max()),
@@ -205,7 +200,7 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
                             leave=False):
         base = circuits[name]
         made[(name, valve)] = circ = with_valve_response(base, valve * 1e-3) if valve > 0 else base
-        tunings[(name, valve)] = calibrate_for(circ, pipe_label(circ))
+        tunings[(name, valve)] = calibrate_for(circ, circ.pipe_label)
     keep = {trajectory_condition(conditions)}
     jobs = [(s, made[k[:2]], conds, tunings[k[:2]], keep) for s in strategies for k, conds in groups.items()]
     workers = workers or min(2, os.cpu_count() or 1)
@@ -238,17 +233,8 @@ def trajectory_condition(conditions: list[Condition]) -> Condition:
                                           -abs(c.supply_mpa - 25.0)))
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _figure_pressure(summary: list[dict], path: Path, stroke: float) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 5))
     for strategy in dict.fromkeys(s["strategy"] for s in summary):
         sub = [s for s in summary if s["strategy"] == strategy]
@@ -260,13 +246,11 @@ def _figure_pressure(summary: list[dict], path: Path, stroke: float) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(f"position error by strategy (time-based calibrated at {REFERENCE_MPA:g} MPa, no load)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def _figure_distribution(rows: list[dict], path: Path, stroke: float) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     names = list(dict.fromkeys(r["strategy"] for r in rows))
     data = [np.maximum([r["abs_error_mm"] for r in rows if r["strategy"] == s], 0.01) for s in names]
@@ -280,13 +264,11 @@ def _figure_distribution(rows: list[dict], path: Path, stroke: float) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(f"final position error, every run ({len(rows) // max(len(names), 1)} per strategy)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def _figure_trajectory(kept: dict, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 5))
     cond = next(iter(kept))[1]
     for (strategy, _), r in kept.items():
@@ -305,6 +287,4 @@ def _figure_trajectory(kept: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     ax.set_title(f"one move: {cond.x0_mm:g} -> {cond.target_mm:g} mm at {cond.supply_mpa:g} MPa, "
                  f"{cond.load_kn:g} kN unknown load ({cond.circuit})")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)

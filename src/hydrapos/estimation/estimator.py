@@ -119,6 +119,21 @@ class EstimatorSettings:
     hold_settle: float = 0.6
 
 
+#: kernel parameter column -> the EstimatorSettings field it holds (the same for every cylinder);
+#: the retraction's delays default to the extension's and are set apart
+SETTING_COLUMNS = {
+    EK.SIG_REL: "sigma_rel", EK.P_MAX: "p_max", EK.TAU_F: "tau_fast", EK.TAU_D: "tau_slow",
+    EK.STOP_FRAC: "stop_fraction", EK.STOP_MIN_DROP: "stop_min_drop", EK.STOP_MIN_TIME: "stop_min_time",
+    EK.STOP_SIGMA: "stop_sigma", EK.STOP_HOLD: "stop_hold", EK.DELAY_ON_E: "delay_on", EK.DELAY_OFF_E: "delay_off",
+    EK.SLOPE_ON_E: "delay_slope_on", EK.SLOPE_OFF_E: "delay_slope_off", EK.SLOPE_ON_R: "delay_slope_on_retract",
+    EK.SLOPE_OFF_R: "delay_slope_off_retract", EK.DELAY_P_REF: "delay_pressure", EK.SUP_A: "supply_a",
+    EK.SUP_B: "supply_b", EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
+    EK.LOAD_FRAC: "load_fraction", EK.LOAD_MIN_TIME: "load_min_time", EK.LOAD_SIGMA: "load_sigma",
+    EK.SUP_ERR: "supply_error", EK.SUP_DROP_ERR: "supply_drop_error", EK.TAU_HOLD: "tau_hold",
+    EK.HOLD_SETTLE: "hold_settle",
+}
+
+
 class StrokeEstimator:
     """Streaming stroke estimator for N cylinders (arrays of shape (N,)).
 
@@ -151,36 +166,10 @@ class StrokeEstimator:
             self.prm[j, [EK.K_E, EK.F_E, EK.N_E, EK.AIN_E, EK.AOUT_E]] = e.k, e.force, e.exponent, e.area_in, e.area_out
             self.prm[j, [EK.K_R, EK.F_R, EK.N_R, EK.AIN_R, EK.AOUT_R]] = r.k, r.force, r.exponent, r.area_in, r.area_out
         self.prm[:, EK.STROKE] = stroke
-        self.prm[:, EK.SIG_REL] = st.sigma_rel
-        self.prm[:, EK.P_MAX] = st.p_max
-        self.prm[:, EK.TAU_F] = st.tau_fast
-        self.prm[:, EK.TAU_D] = st.tau_slow
-        self.prm[:, EK.STOP_FRAC] = st.stop_fraction
-        self.prm[:, EK.STOP_MIN_DROP] = st.stop_min_drop
-        self.prm[:, EK.STOP_MIN_TIME] = st.stop_min_time
-        self.prm[:, EK.STOP_SIGMA] = st.stop_sigma
-        self.prm[:, EK.STOP_HOLD] = st.stop_hold
-        self.prm[:, EK.DELAY_ON_E] = st.delay_on
-        self.prm[:, EK.DELAY_OFF_E] = st.delay_off
+        for column, name in SETTING_COLUMNS.items():
+            self.prm[:, column] = getattr(st, name)
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
-        self.prm[:, EK.SLOPE_ON_E] = st.delay_slope_on
-        self.prm[:, EK.SLOPE_OFF_E] = st.delay_slope_off
-        self.prm[:, EK.SLOPE_ON_R] = st.delay_slope_on_retract
-        self.prm[:, EK.SLOPE_OFF_R] = st.delay_slope_off_retract
-        self.prm[:, EK.DELAY_P_REF] = st.delay_pressure
-        self.prm[:, EK.SUP_A] = st.supply_a
-        self.prm[:, EK.SUP_B] = st.supply_b
-        self.prm[:, EK.OBSERVE] = 1.0 if st.observe_load else 0.0
-        self.prm[:, EK.LOAD_STEP] = st.load_step
-        self.prm[:, EK.LOAD_MAX] = st.load_max
-        self.prm[:, EK.LOAD_FRAC] = st.load_fraction
-        self.prm[:, EK.LOAD_MIN_TIME] = st.load_min_time
-        self.prm[:, EK.LOAD_SIGMA] = st.load_sigma
-        self.prm[:, EK.SUP_ERR] = st.supply_error
-        self.prm[:, EK.SUP_DROP_ERR] = st.supply_drop_error
-        self.prm[:, EK.TAU_HOLD] = st.tau_hold
-        self.prm[:, EK.HOLD_SETTLE] = st.hold_settle
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))

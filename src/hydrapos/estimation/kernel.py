@@ -175,11 +175,10 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                         if t_move > min_time and d_slow > d_peak:
                             d_peak = d_slow
                         below = t_move > 2.0 * min_time and d < frac * d_peak
-                        # the load observer: where the move is steady (no command pending, past
-                        # the opening transient, the drop near its level so not reaching a stop)
-                        # the supply relation's flow corrects the load until the model agrees
-                        # the drop's level once the opening's ringing is over (the stop
-                        # detector's peak may come from that ringing)
+                        # the load observer learns where the move is steady: no command pending,
+                        # past the opening's ringing, the drop near its level (so not reaching a
+                        # stop). The level is read after the ringing (the stop detector's peak may
+                        # come from it)
                         if t_move > load_t0 and d_slow > d_level:
                             d_level = d_slow
                         steady = (raw == c and t_move > load_t0 and d >= load_frac * d_level

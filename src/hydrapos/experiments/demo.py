@@ -21,7 +21,7 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points, format_table, write_report
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
-from hydrapos.control.compare import TRAINING, compare, pipe_label
+from hydrapos.control.compare import TRAINING, compare
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
@@ -58,7 +58,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     fits, selfcal, tables = {}, {}, []
     report.heading("1. Calibration from the bench sweep (the paper's Table 8, with leave-one-out)")
     for name, c in circuits.items():
-        pipe = pipe_label(c)
+        pipe = c.pipe_label
         logs = [r.as_log(f"{name}-{p:g}MPa") for n, p, _, r in sweep if n == name]
         fit = calibrate_points(points_from_logs(logs, c, pipe), c)
         fits[pipe] = fit
@@ -85,7 +85,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     # 4. stroke-estimation accuracy on the main circuit
     progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
     t = time.perf_counter()
-    pipe = pipe_label(main)
+    pipe = main.pipe_label
     train = [Plant(main, supply_pressure=p, seed=s).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}MPa")
              for p, s in ((10e6, 9), (28e6, 8))]
     tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe)[0]

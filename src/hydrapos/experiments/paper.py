@@ -15,30 +15,18 @@ import numpy as np
 from hydrapos.params import Circuit, load_preset
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
+from hydrapos.report.figures import pyplot, save
 from hydrapos.sim.result import SimResult
 from hydrapos.units import LPM, MPA, from_si
 
 
-def _figure():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _finish(fig, axes, title: str, path: Path, legend_size: int = 8) -> Path:
     """Grid and legend on every axis, the title, and the figure saved as PNG and closed."""
-    plt = _figure()
     for a in np.ravel(axes):
         a.grid(alpha=0.3)
         a.legend(fontsize=legend_size)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _progress(iterable, desc: str, total: int | None = None):
@@ -67,7 +55,7 @@ def fig6_cycle(seed: int = 6) -> SimResult:
 def paper_fig6(out: Path) -> list[Path]:
     r = fig6_cycle()
     data = r.to_parquet(out / "fig6.parquet")
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     t = r.time
     ax[0].plot(t, r.measured["x"] * 1e3, color="0.6", lw=0.5, label="laser sensor")
@@ -148,7 +136,7 @@ def _smooth(values, rate: float = 2000.0):
 def paper_fig7(out: Path) -> list[Path]:
     circuits = [load_preset("paper-dn10"), load_preset("paper-dn20")]
     results = ramp_runs(circuits)
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(12, 5), sharey=False)
     paths = []
     for a, c, r in zip(ax, circuits, results):
@@ -173,7 +161,7 @@ def paper_fig8(out: Path) -> list[Path]:
     base = load_preset("paper-dn20")
     circuits = [_with_pipes(base, d * 1e-3, f"DN{d}") for d in FIG8_DIAMETERS_MM]
     results = ramp_runs(circuits)
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
     import pandas as pd
 
@@ -269,14 +257,14 @@ def bench_sweep(out: Path) -> list[Path]:
     points, drops, paths = [], [], []
     for name, p, c, r in runs:
         paths.append(r.to_parquet(logs / f"{name}-{p:g}MPa.parquet"))
-        points += steady_points(r, c, name.split("-")[-1].upper())
-        drops += steady_drops(r, c, name.split("-")[-1].upper())
+        points += steady_points(r, c, c.pipe_label)
+        drops += steady_drops(r, c, c.pipe_label)
     table = pd.DataFrame(points)
     csv = out / "operating_points.csv"
     table.to_csv(csv, index=False, float_format="%.4f")
     drops_csv = out / "component_drops.csv"
     pd.DataFrame(drops).to_csv(drops_csv, index=False, float_format="%.4f")
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
     for a, direction in zip(ax, ("extend", "retract")):
         for name in ("paper-dn10", "paper-dn20"):

@@ -227,6 +227,11 @@ class Circuit(Params):
     description: str = ""
     provenance: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
 
+    @property
+    def pipe_label(self) -> str:
+        """The pipe layout's name in calibrations: DN of the connecting hoses ("DN20")."""
+        return f"DN{self.pipe_c2.diameter * 1e3:.0f}"
+
     @classmethod
     def _extra_keys(cls) -> tuple[str, ...]:
         return ("name", "description", "provenance")

@@ -126,12 +126,9 @@ class SimResult:
 
     def plot(self, path: str | Path | None = None, title: str | None = None):
         """Displacement, flows and pressures against time; saved as PNG when ``path`` is given."""
-        import matplotlib
+        from hydrapos.report.figures import pyplot, save
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+        fig, ax = pyplot().subplots(3, 1, figsize=(9, 8), sharex=True)
         t = self.time
         ax[0].plot(t, self.measured["x"] * 1e3, lw=0.6, color="0.6", label="sensor")
         ax[0].plot(t, self.true["x"] * 1e3, lw=1.2, label="true")
@@ -148,10 +145,10 @@ class SimResult:
             a.grid(alpha=0.3)
             a.legend(fontsize=7, loc="best")
         fig.suptitle(title or self.metadata.get("title", "hydrapos simulation"))
-        fig.tight_layout()
         if path is not None:
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
+            save(fig, path)
+        else:
+            fig.tight_layout()
         return fig
 
 

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hydrapos.calibration.model import FlowModel
 from hydrapos.calibration.points import calibrate_points
@@ -222,3 +224,19 @@ def test_supply_relation_inverts_exactly():
         assert float(m.flow(m.drop(q))) == pytest.approx(q, rel=1e-9, abs=1e-15)
 
     check()
+
+
+@settings(max_examples=300, deadline=None)
+@given(n=st.floats(0.3, 1.0), d0=st.floats(1e2, 1e7), u=st.floats(-0.2, 0.2))
+def test_the_power_forms_series_matches_the_power(n, d0, u):
+    """The kernel's drive**n from an anchor (Taylor to u⁴ within ±10 %, exact beyond) against
+    Python's power: the series' remainder bound is 1e-6 relative (kernel._power's docstring)."""
+    from hydrapos.estimation.kernel import _power
+
+    drive = d0 * (1.0 + u)
+    p, a, pa = _power(drive, n, d0, d0**n)
+    assert p == pytest.approx(drive**n, rel=1e-6)
+    if abs(u) < 0.099:
+        assert a == d0  # the anchor kept
+    elif abs(u) > 0.101:
+        assert (a, pa) == (drive, p)  # beyond 10 %: exact, and the new anchor

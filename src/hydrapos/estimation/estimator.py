@@ -211,13 +211,18 @@ class StrokeEstimator:
         m = len(time)
 
         def cylinder_major(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
-            return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(m, -1).T)
+            a = np.asarray(a, dtype=float).reshape(m, -1)
+            if a.shape[1] == 1:  # one cylinder: a row already
+                return np.ascontiguousarray(a.reshape(1, m))
+            out = np.empty(a.shape[::-1])
+            EK.cylinder_major(a, out)
+            return out
 
         cmd, pin, pout = cylinder_major(valve_cmd), cylinder_major(p_in), cylinder_major(p_out)
-        if pin.shape[0] != self.n or cmd.shape[0] != self.n:
+        if pin.shape[0] != self.n or cmd.shape[0] != self.n or pout.shape[0] != self.n:
             raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[0]}")
         out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow", "load")}
-        flags = np.zeros(pin.shape, dtype=np.int64)
+        flags = np.empty(pin.shape, dtype=np.uint8)
         before = self.state[0, EK.T_LAST]
         bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
                      flags)

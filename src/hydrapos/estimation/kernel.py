@@ -21,8 +21,8 @@ N_PARAM = 41
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
- ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2) = range(33)
-N_STATE = 33
+ ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_D, POW_P) = range(35)
+N_STATE = 35
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -32,6 +32,7 @@ NO_HOLD_REFERENCE = 16  # a move began without a hold before it: no stop detecti
 SNAPSHOT = 0.1  # s: the load observer keeps what it learnt only this long after
 T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independent (2 x 70 ms)
 MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its scatter is known)
+POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
 
 
 @njit(cache=True, inline="always")
@@ -50,11 +51,45 @@ def _posterior(prior, var, n, s, ss, dt, bias2):
 
 
 @njit(cache=True, inline="always")
-def _flow(k, force, n, a_in, a_out, p_in, p_out):
+def _power(drive, n, d0, p0):
+    """``drive**n`` and the anchor it was taken from: where ``drive`` is within ±10 % of the
+    anchor ``d0`` (``p0 = d0**n``), p0·(1 + u)^n by its Taylor series to u⁴, u = drive/d0 − 1;
+    the remainder is C(n, 5)·u⁵·(1 + ξ)^(n−5), below 1e-6 relative for 0 < n ≤ 1 (|C(n, 5)| ≤
+    0.03, |u|⁵ ≤ 1e-5, (1 + ξ)^(n−5) ≤ 0.9^−5 = 1.7). Otherwise exactly, and it becomes the
+    anchor. Within a move the drive changes by the pressure noise, so an exp and a log are paid
+    now and then instead of at every sample."""
+    u = drive / d0 - 1.0
+    if abs(u) <= POW_SPAN:
+        c2 = n * (n - 1.0) * 0.5
+        c3 = c2 * (n - 2.0) / 3.0
+        c4 = c3 * (n - 3.0) * 0.25
+        return p0 * (1.0 + u * (n + u * (c2 + u * (c3 + u * c4)))), d0, p0
+    p = math.exp(n * math.log(drive))
+    return p, drive, p
+
+
+@njit(cache=True, inline="always")
+def _flow(k, force, n, a_in, a_out, p_in, p_out, d0, p0):
+    """Q = k·max(A_in·p_in − A_out·p_out − F, 0)^n (Eqs. 15, 27), and the power's anchor."""
     drive = a_in * p_in - a_out * p_out - force
     if drive <= 0.0:
-        return 0.0
-    return k * (math.sqrt(drive) if n == 0.5 else math.exp(n * math.log(drive)))
+        return 0.0, d0, p0
+    if n == 0.5:
+        return k * math.sqrt(drive), d0, p0
+    p, d0, p0 = _power(drive, n, d0, p0)
+    return k * p, d0, p0
+
+
+@njit(cache=True)
+def cylinder_major(a, out):
+    """``out[j, i] = a[i, j]``, in 32 x 32 tiles (a plain transpose of a (M, N) log touches a new
+    page at every element and runs at a fraction of the memory's speed)."""
+    m, n = a.shape
+    for i0 in range(0, m, 32):
+        for j0 in range(0, n, 32):
+            for j in range(j0, min(j0 + 32, n)):
+                for i in range(i0, min(i0 + 32, m)):
+                    out[j, i] = a[i, j]
 
 
 @njit(cache=True, error_model="numpy")
@@ -94,6 +129,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
             st[LOAD_VAR] = load_sig * load_sig
         s_move, d_level = st[S_MOVE], st[D_LEVEL]
+        pw_d, pw_p = st[POW_D], st[POW_P]
         for i in range(m):
             t = time[i]
             flag = 0
@@ -106,15 +142,15 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
             if raw != cmd_raw:
                 cmd_raw = raw
                 t_change = t
-            # the delays drift with the supply pressure (the hold level before the move): at a
-            # higher pressure a closing valve throttles the flow later
-            dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
-            on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
-            off_e = max(off_e0 + s_off_e * dp_ref, 0.0)
-            on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
-            off_r = max(off_r0 + s_off_r * dp_ref, 0.0)
             c_new = c
             if raw != c:
+                # the delays drift with the supply pressure (the hold level before the move): at a
+                # higher pressure a closing valve throttles the flow later
+                dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
+                on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
+                off_e = max(off_e0 + s_off_e * dp_ref, 0.0)
+                on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
+                off_r = max(off_r0 + s_off_r * dp_ref, 0.0)
                 if c == 0.0:
                     if t - t_change >= (on_e if raw > 0.0 else on_r):
                         c_new = raw
@@ -163,9 +199,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 if good:
                     # the load (+ pushes the rod in) opposes extension and helps retraction
                     if c > 0.0:
-                        q = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po)
+                        q, pw_d, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_d, pw_p)
                     else:
-                        q = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po)
+                        q, pw_d, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_d, pw_p)
                     q_last = q
                     # stop detector: the drop along the supply line (hold level - p_in) vanishes
                     p_filt += dt / (tau_f + dt) * (pi - p_filt)
@@ -229,9 +265,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             load = new
                             # the flow at this sample, with the new load
                             if c > 0.0:
-                                q = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po)
+                                q, pw_d, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_d, pw_p)
                             else:
-                                q = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po)
+                                q, pw_d, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_d, pw_p)
                         t_below = t_below + dt if below else 0.0
                         if d_peak > min_drop and t_below >= stop_hold:
                             target = stroke if c > 0.0 else 0.0
@@ -276,4 +312,5 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
         st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
         st[S_MOVE], st[D_LEVEL] = s_move, d_level
+        st[POW_D], st[POW_P] = pw_d, pw_p
     return -1

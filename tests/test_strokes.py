@@ -36,18 +36,20 @@ def test_full_strokes_are_found_from_pressure_alone(runs):
         assert abs(x[s.start] - (0.9 if s.direction == "retract" else 0.0)) < 3e-3
 
 
-def test_self_calibration_recovers_the_flow_within_3_percent(dn20, runs):
+@pytest.mark.parametrize("closures, tol", [(False, 0.03), (True, 0.01)])
+def test_self_calibration_recovers_the_flow(dn20, runs, closures, tol):
     """Three logs without a displacement sensor, 8-28 MPa: the self-calibrated model's flow
-    against the steady model of the same circuit. Measured: 1-2.6 % low (the flow window runs
-    40-80 ms longer than the motion, while the hoses fill and after the stop)."""
-    cal, strokes = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
+    against the steady model of the same circuit. Measured: from the full strokes' own flow
+    window 1.2-2.7 % low (it runs 40-80 ms longer than the motion, while the hoses fill and
+    after the stop); refitted on the closures between stops 0.1-0.5 % low."""
+    cal, strokes = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=closures)
     assert len(strokes) == 6
     for direction in ("extend", "retract"):
         m = cal.model("DN20", direction)
         for p_in in (8e6, 16e6, 28e6):
             model = float(m.flow(p_in, 0.05e6))
             truth = float(solve(dn20, direction, p_in, 0.05e6).flow)
-            assert model == pytest.approx(truth, rel=0.03), (direction, p_in)
+            assert model == pytest.approx(truth, rel=tol), (direction, p_in)
 
 
 def test_points_from_sensor_logs(dn20, runs):
@@ -112,17 +114,18 @@ def _supply_truth(circuit, q):
 
 
 def test_supply_relation_from_sensor_logs_and_from_full_strokes(dn20, runs):
-    """Both ways of fitting the load-independent supply relation against the circuit's own
+    """The ways of fitting the load-independent supply relation against the circuit's own
     (by hand above), at 100 and 250 L/min. From the displacement sensor within 3 % (measured
-    0.7-1.5 %); from full strokes within 6 % (measured 4.7-5.3 % high: over a stroke the
+    0.7-1.5 %); from full strokes alone within 6 % (measured 4.7-5.3 % high: over a stroke the
     supply also fills the vented inlet hose to working pressure, ~1 % more volume, and the
-    flow window runs long; issue 4's open self-calibration bias)."""
+    flow window runs long); against the closures' flow model within 2 % (measured 0.8-1.0 %)."""
     from_points = points_from_logs([_log(r, True) for r in runs], dn20, "DN20")
     from hydrapos.calibration.points import calibrate_points
 
     fitted = calibrate_points(from_points, dn20).calibration.supply
-    self_cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
-    for model, tol in ((fitted, 0.03), (self_cal.supply, 0.06)):
+    strokes_only, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=False)
+    closures, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20")
+    for model, tol in ((fitted, 0.03), (strokes_only.supply, 0.06), (closures.supply, 0.02)):
         for q_lpm in (100.0, 250.0):
             q = q_lpm / 60000
             assert float(model.drop(q)) == pytest.approx(_supply_truth(dn20, q), rel=tol), q_lpm

@@ -275,13 +275,21 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
     circuit = pick_circuit(preset, params_file)
     data = [read_log(p) for p in logs]
     if self_cal:
-        cal, strokes = self_calibrate(data, circuit, pipe)
+        from hydrapos.calibration.closure import describe_closures, fit_closures
+        from hydrapos.calibration.model import CalibrationError
+
+        cal, strokes = self_calibrate(data, circuit, pipe, closures=False)
         for st in strokes:
             click.echo(f"  full {st.direction:8s} stroke in {st.log}: {len(st.dt) / data[0].sample_rate:.2f} s of flow")
         for m in cal.models.values():
             sig = f" +/- {m.force_sigma / 1e3:.2f}" if m.force_sigma else " (assumed)"
             click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
                        f"F = {m.force / 1e3:.2f}{sig} kN")
+        try:
+            cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe)
+            click.echo(describe_closures(closure_fit, pipe))
+        except CalibrationError as e:
+            click.echo(f"no refit on closures ({e}): the full strokes' fit stands")
         if cal.supply is not None:
             from hydrapos.calibration.supply import describe_supply
 

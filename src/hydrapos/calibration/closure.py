@@ -1,0 +1,327 @@
+"""Self-calibration of the flow coefficients and the valve's stop delays from the stops, with
+no displacement sensor.
+
+A stop is a known position. Between two stops the estimator integrates each move's flow
+from its command + ``delay_on`` to its command's end + ``delay_off`` (Eq. 18); the move that
+reaches the next stop flows until the piston arrives there. So every stretch of a log from
+one detected stop to the next is an equation, a *closure*:
+
+    Σ_moves ± (k_d / A_d) · ∫ f_d(p_in, p_out) dt = x_stop_end − x_stop_start,
+
+f_d = max(A_in·p_in − A_out·p_out − F_d, 0)^½ (Eqs. 15, 27). A full stroke is a closure of
+one move (it fixes k and, at several pressures, F); a partial move followed by a move to the
+stop adds the stop delay (to first order a partial move ends off by its flow × the error in
+δ_off − δ_on).
+
+Where the last move ends is not seen directly: the estimator detects the stop when the supply
+drop has vanished for its ``stop_hold``, a lag ``L`` after the piston arrived. ``L`` is
+measured on each final move from the inlet pressure at the valve: the arrival stops the flow,
+and one wave travel later (half the round trip the opening's dip and returning peak show) the
+pressure leaves the level it held during the move. The closures alone cannot tell ``L`` from
+δ_on (only their sum enters a full stroke: a valley of equal residuals); with ``L`` measured
+they fix δ_on too. Where ``L`` cannot be measured it is fitted and δ_on stays as given.
+
+Least squares on the closures' residuals [m], all unknowns at once: k, F, δ_on and δ_off per
+direction (δ_off only where a direction has partial moves to tell it; otherwise it keeps its
+lead over δ_on). Assumed: the flow model's form (orifice, n = ½), constant delays (no drift
+with the supply pressure), the load during the logs is the one F absorbs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from hydrapos.calibration.model import Calibration, CalibrationError
+from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
+from hydrapos.io.tables import Log
+from hydrapos.sim.sensors import moving_average
+
+
+
+DIRECTIONS = ("extend", "retract")
+DELAY_BOUNDS = (0.0, 0.4)  # s: a stop delay
+LAG_BOUNDS = (-0.05, 0.4)  # s: from arrival to the detected stop
+FAST = 0.005  # s: running mean of p_in for the wave and arrival signatures
+STEADY = (0.6, 0.3)  # s before a detected stop: where the drop's level before the arrival is read
+
+
+@dataclass(frozen=True)
+class Move:
+    """One move of a closure: its direction (+1/−1), command start and end [s]; ``final``
+    moves end at the detected stop (``end`` is the detection's time)."""
+
+    log: int
+    direction: int
+    start: float
+    end: float
+    final: bool
+    lag: float = float("nan")  # final moves: the detection's lag behind the arrival, as measured [s]
+
+
+@dataclass(frozen=True)
+class Closure:
+    """The moves from one detected stop to the next, and how far the piston went [m]."""
+
+    moves: tuple[Move, ...]
+    travel: float
+
+    @property
+    def partial(self) -> bool:
+        return len(self.moves) > 1
+
+
+@dataclass(frozen=True)
+class ClosureFit:
+    """What the closures gave: per direction k, F, δ_on, δ_off and the detector's lag L [s]; the
+    closures' RMS residual [m] before and after the fit, and the largest after."""
+
+    closures: list[Closure]
+    k: dict[str, float]
+    force: dict[str, float]
+    delay_on: dict[str, float]
+    delay_off: dict[str, float]
+    lag: dict[str, float]  # the detection's lag behind the arrival, median of the measured ones per direction
+    lag_fitted: float  # where some could not be measured, the one lag fitted for them (else NaN)
+    rms_before: float
+    rms_after: float
+    worst_after: float
+
+
+def _runs(cmd: np.ndarray) -> list[tuple[int, int]]:
+    """(first, end) sample indices of the runs of one non-zero command."""
+    edges = np.flatnonzero(np.diff(cmd)) + 1
+    bounds = np.r_[0, edges, len(cmd)]
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if cmd[a] != 0]
+
+
+def _wave_time(t, fast, runs) -> float:
+    """The pressure wave's travel time along the hose [s]: when a valve opens the inlet
+    pressure dips, the wave runs to the closed cylinder and back, and returns as a peak; half
+    the dip-to-peak time, the median over the moves that start from rest. NaN without one."""
+    halves = []
+    for a, _ in runs:
+        seg = fast[a:a + int(0.2 / np.median(np.diff(t[:100])))]
+        if a == 0 or len(seg) < 20:
+            continue
+        dip = int(np.argmin(seg[: len(seg) // 2 + 1]))
+        peak = dip + int(np.argmax(seg[dip:]))
+        if peak > dip:
+            halves.append(0.5 * (t[a + peak] - t[a + dip]))
+    return float(np.median(halves)) if halves else np.nan
+
+
+def _detection_lag(t, fast, det, wave) -> float:
+    """How long after the piston arrived the estimator detected the stop at sample ``det``:
+    the inlet pressure leaves its level one wave travel after the arrival. Where its 5 ms mean
+    last rose through 4 σ and 8 σ above the level it held 0.6-0.3 s before the detection, the
+    rise is extrapolated back to the level (a threshold alone would see it 10 ms late). NaN
+    where the level cannot be read or the pressure never rose (then the fit finds the lag)."""
+    steady = (t > t[det] - STEADY[0]) & (t < t[det] - STEADY[1])
+    if steady.sum() < 20 or not np.isfinite(wave):
+        return np.nan
+    level, sigma = np.median(fast[steady]), np.std(fast[steady])
+
+    def last_below(n_sigma):  # the last sample before det under level + n σ
+        k = det - 1
+        while k > 0 and fast[k] > level + n_sigma * sigma:
+            k -= 1
+        return k
+
+    k4, k8 = last_below(4.0), last_below(8.0)
+    if det - k4 < 2 or t[k4] < t[det] - STEADY[1]:
+        return np.nan
+    onset = t[k4] - (t[k8] - t[k4])
+    return float(t[det] - onset + wave)
+
+
+def find_closures(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None) -> list[Closure]:
+    """The closures of the logs: the estimator (with ``calibration``) finds the stops; the
+    moves between two of them, in order, make one closure."""
+    out = []
+    for n, log in enumerate(logs):
+        est = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe)
+        o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
+        detected = np.flatnonzero(o["flags"] & FLAGS["stop_detected"])
+        runs = _runs(log.valve_cmd)
+        t = log.time
+        fast = moving_average(_filled(log.channels["p_in"]), max(1, int(FAST * log.sample_rate)))
+        wave = _wave_time(t, fast, runs)
+        for prev, det in zip(detected[:-1], detected[1:]):
+            moves = []
+            at_stop = int(log.valve_cmd[prev])  # the direction of the stop the closure starts at
+            for a, b in runs:
+                if a <= prev or a > det:
+                    continue  # before the stop the closure starts from (or the run that reached it)
+                if not moves and log.valve_cmd[a] == at_stop:
+                    continue  # pushing into the stop it rests at: nothing flows (the estimator clamps)
+                final = a <= det < b
+                lag = _detection_lag(t, fast, det, wave) if final else np.nan
+                moves.append(Move(n, int(log.valve_cmd[a]), float(t[a]), float(t[det] if final else t[b]), final, lag))
+            if not moves or not moves[-1].final:
+                continue
+            x_start = stroke if log.valve_cmd[prev] > 0 else 0.0
+            x_end = stroke if log.valve_cmd[det] > 0 else 0.0
+            out.append(Closure(tuple(moves), x_end - x_start))
+    return out
+
+
+def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
+                 pipe: str | None = None) -> tuple[Calibration, ClosureFit]:
+    """The calibration with k, F, delay_on (and delay_off where there are partial moves) per
+    direction refitted on the closures of ``logs``; no displacement sensor needed. Starts from
+    ``calibration`` (the full strokes' fit of :func:`strokes.self_calibrate`), whose stop
+    detection finds the closures."""
+    closures = find_closures(logs, calibration, stroke, pipe)
+    if not closures:
+        raise CalibrationError("no stretch from one detected stop to the next in the logs: closures need "
+                               "two stops with the moves between them")
+    used = {_direction(m) for c in closures for m in c.moves}
+    if used != set(DIRECTIONS):
+        raise CalibrationError(f"closures found only for {', '.join(sorted(used))}: both directions need one")
+    with_partial = {_direction(m) for c in closures if c.partial for m in c.moves if not m.final}
+    models = {d: calibration.model(pipe, d) for d in DIRECTIONS}
+    base = EstimatorSettings()
+    delays = calibration.delays
+    on0 = {"extend": delays.get("delay_on", base.delay_on)}
+    on0["retract"] = delays.get("delay_on_retract", on0["extend"])
+    off0 = {"extend": delays.get("delay_off", base.delay_off)}
+    off0["retract"] = delays.get("delay_off_retract", off0["extend"])
+
+    # per log and direction the drive without F and the time steps; f follows per trial F
+    drives = []
+    for log in logs:
+        p_in, p_out = _filled(log.channels["p_in"]), _filled(log.channels["p_out"])
+        dt = np.diff(log.time, prepend=log.time[0])  # the estimator's rectangle rule: q_i * (t_i - t_(i-1))
+        drives.append({d: (models[d].area_in * p_in - models[d].area_out * p_out, dt) for d in DIRECTIONS})
+
+    # theta: log k-ratio, F [kN], delay_on, delay_off (per direction), one lag
+    names = ["k", "F", "on", "off"]
+    theta0 = np.array([0.0, 0.0, models["extend"].force / 1e3, models["retract"].force / 1e3,
+                       on0["extend"], on0["retract"], off0["extend"], off0["retract"], 0.1])
+    lower = np.array([-0.5, -0.5, -200.0, -200.0, *DELAY_BOUNDS[:1] * 4, LAG_BOUNDS[0]])
+    upper = np.array([0.5, 0.5, 200.0, 200.0, *DELAY_BOUNDS[1:] * 4, LAG_BOUNDS[1]])
+    # delay_on is fitted if every detection's lag was measured; else the lag is fitted and
+    # delay_on stays as given (the closures fix only their sum: a valley along delay_on + L)
+    unmeasured = any(m.final and not np.isfinite(m.lag) for c in closures for m in c.moves)
+    partial = ["extend" in with_partial, "retract" in with_partial]
+    free = np.array([True] * 4 + [not unmeasured] * 2 + partial + [unmeasured])
+    theta0 = np.clip(theta0, lower, upper)
+
+    def unpack(theta):
+        got = {name: {d: float(theta[2 * i + j]) for j, d in enumerate(DIRECTIONS)} for i, name in enumerate(names)}
+        got["k"] = {d: float(np.exp(v)) * models[d].k for d, v in got["k"].items()}
+        got["F"] = {d: v * 1e3 for d, v in got["F"].items()}
+        for d in DIRECTIONS:  # without a partial move the stop delay keeps its lead over delay_on
+            if d not in with_partial:
+                got["off"][d] = got["on"][d] + off0[d] - on0[d]
+        return got, float(theta[8])
+
+    def residuals(free_theta):
+        theta = theta0.copy()
+        theta[free] = free_theta
+        p, lag = unpack(theta)
+        cums = [{d: np.cumsum(np.sqrt(np.maximum(drive - p["F"][d], 0.0)) * dt) for d, (drive, dt) in dd.items()}
+                for dd in drives]
+        r = []
+        for c in closures:
+            travel = 0.0
+            for m in c.moves:
+                d = _direction(m)
+                t, cum = logs[m.log].time, cums[m.log][d]
+                a = m.start + p["on"][d]
+                b = m.end - (m.lag if np.isfinite(m.lag) else lag) if m.final else m.end + p["off"][d]
+                if b > a:
+                    travel += m.direction * p["k"][d] * (np.interp(b, t, cum) - np.interp(a, t, cum)) / models[d].area_in
+            r.append(travel - c.travel)
+        return np.array(r)
+
+    before = residuals(theta0[free])
+    fit = least_squares(residuals, theta0[free], bounds=(lower[free], upper[free]), x_scale="jac", diff_step=1e-4)
+    theta = theta0.copy()
+    theta[free] = fit.x
+    p, lag = unpack(theta)
+    new_models = dict(calibration.models)
+    for d, m in models.items():
+        n = sum(1 for c in closures for mv in c.moves if _direction(mv) == d)
+        new_models[(m.pipe, d)] = replace(m, form="orifice", exponent=0.5, k=p["k"][d], force=p["F"][d],
+                                          k_sigma=0.0, force_sigma=0.0, n_points=n)
+    new_delays = {"delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
+                  "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
+    source = (calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"
+    cal = replace(calibration, models=new_models, delays=new_delays, source=source)
+    cal = replace(cal, supply=_supply(logs, closures, cal, pipe, lag) or calibration.supply)
+    measured = {d: float(np.median(lags)) if (lags := [m.lag for c in closures for m in c.moves
+                                                       if m.final and _direction(m) == d and np.isfinite(m.lag)])
+                else np.nan for d in DIRECTIONS}
+    return cal, ClosureFit(closures, p["k"], p["F"], p["on"], p["off"], measured, lag if unmeasured else np.nan,
+                           _rms(before), _rms(fit.fun),
+                           float(np.max(np.abs(fit.fun))))
+
+
+def _supply(logs, closures, calibration, pipe, lag_fitted):
+    """The supply relation refitted against the closures' own flow model: per move from rest,
+    its steady part (0.5 s after the command to 0.2 s before it ends, or before the arrival)
+    gives the drop below the hold level and the model's mean flow there (the load observer
+    compares exactly these two). None with fewer than two such moves."""
+    from hydrapos.calibration.strokes import _hold_level
+    from hydrapos.calibration.supply import fit_supply_points
+
+    drops, flows = [], []
+    for c in closures:
+        for m in c.moves:
+            log = logs[m.log]
+            t = log.time
+            a = int(np.searchsorted(t, m.start))
+            end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
+            steady = (t >= m.start + 0.5) & (t <= end - 0.2)
+            hold = _hold_level(log, a)
+            if steady.sum() < int(0.3 * log.sample_rate) or not np.isfinite(hold):
+                continue
+            model = calibration.model(pipe, _direction(m))
+            p_in, p_out = log.channels["p_in"][steady], log.channels["p_out"][steady]
+            drops.append(hold - float(np.nanmean(p_in)))
+            flows.append(float(np.nanmean(model.flow(p_in, p_out))))
+    try:
+        return fit_supply_points(drops, flows)
+    except CalibrationError:
+        return None
+
+
+def describe_closures(fit: ClosureFit, pipe: str) -> str:
+    """What the closures gave, for the terminal."""
+    n_partial = sum(c.partial for c in fit.closures)
+    lines = [f"refit on {len(fit.closures)} closures between stops ({n_partial} with partial moves): residual "
+             f"RMS {fit.rms_before * 1e3:.2f} -> {fit.rms_after * 1e3:.2f} mm, worst {fit.worst_after * 1e3:.2f} mm"]
+    for d in DIRECTIONS:
+        lag = fit.lag[d] if np.isfinite(fit.lag[d]) else fit.lag_fitted
+        lines.append(f"{pipe} {d:8s} from closures: k = {fit.k[d]:.4g} m3/s/sqrt(N), F = {fit.force[d] / 1e3:.2f} kN, "
+                     f"delay on {fit.delay_on[d] * 1e3:.0f} ms, off {fit.delay_off[d] * 1e3:.0f} ms; "
+                     f"stops detected {lag * 1e3:.0f} ms after the arrival")
+    return "\n".join(lines)
+
+
+def _direction(m: Move) -> str:
+    return DIRECTIONS[0] if m.direction > 0 else DIRECTIONS[1]
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(r))))
+
+
+def _filled(p: np.ndarray) -> np.ndarray:
+    """Non-finite samples replaced by the last finite one before them (as the estimator holds
+    its flow through a dropout); leading ones by the first finite sample."""
+    p = np.asarray(p, dtype=float)
+    good = np.isfinite(p)
+    if good.all():
+        return p
+    if not good.any():
+        raise CalibrationError("a pressure channel has no finite sample")
+    idx = np.where(good, np.arange(len(p)), 0)
+    np.maximum.accumulate(idx, out=idx)
+    out = p[idx]
+    out[: np.argmax(good)] = p[np.argmax(good)]
+    return out

@@ -4,8 +4,9 @@
 
 Prints:
 
-- batch throughput: samples per second on one core, one long log of 1500 cylinders;
-- streaming: 1500 cylinders at 2 kHz fed in 10 ms chunks, the share of one core it takes;
+- speed, on a synthetic face (noise, no supply drop) and on a simulated one (windows of simulated
+  runs): batch samples per second on one core through ``update`` and for the compiled loop
+  alone, and streaming 1500 cylinders at 2 kHz in 10 ms chunks as the share of one core;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals): the stroke error's worst
   case and 95th percentile over every sample, for operating points with the valve delays
@@ -34,6 +35,7 @@ from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.control.compare import TRAINING
 from hydrapos.estimation import StrokeEstimator
+from hydrapos.estimation import kernel as EK
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
@@ -43,14 +45,16 @@ from hydrapos.sim.plant import Plant
 def calibrate(circuit):
     """Operating points from sensor logs at 5, 12, 20, 31 MPa, delays from two sensor logs at
     10 and 28 MPa (the identification schedule the demo and `compare` use: two partial moves and
-    two full strokes); and self-calibration from the same bench logs without the sensor."""
+    two full strokes); and self-calibration from the same bench logs without the sensor and the
+    working cycle twice at 10 and 28 MPa without it (closures between stops)."""
     runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
     pts = points_from_logs([r.as_log() for _, _, _, r in runs], circuit, "DN20")
     cal = calibrate_points(pts, circuit).calibration
     logs = [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}")
             for p, seed in ((10e6, 9), (28e6, 8))]
     tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
-    selfcal = self_calibrate([r.as_log(displacement=False) for _, _, _, r in runs], circuit, "DN20")[0]
+    field = [r.as_log(displacement=False) for _, _, _, r in runs] + accuracy.self_calibration_logs(circuit)
+    selfcal = self_calibrate(field, circuit, "DN20")[0]
     return cal, tuned, selfcal
 
 
@@ -66,34 +70,69 @@ def measure_accuracy(circuit, cal, tuned, selfcal):
     return out
 
 
-def speed(cal):
-    n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
+def synthetic_face(n, m):
+    """Noise around 20 MPa / 0.1 MPa with a move of each direction and no supply drop: the
+    stop detector's branches see noise (a worst case for the processor's branch prediction)."""
     rng = np.random.default_rng(0)
-    t = np.arange(1, m + 1) * 5e-4
     cmd = np.zeros((m, n))
     cmd[2000:12000] = 1
     cmd[14000:19000] = -1
-    p_in = 20e6 + 1e5 * rng.standard_normal((m, n))
-    p_out = 0.1e6 + 1e5 * rng.standard_normal((m, n))
-    est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-    est.update(t[:10], cmd[:10], p_in[:10], p_out[:10])  # compile
-    walls = []
-    for _ in range(3):
+    return cmd, 20e6 + 1e5 * rng.standard_normal((m, n)), 0.1e6 + 1e5 * rng.standard_normal((m, n))
+
+
+def simulated_face(circuit, n, m):
+    """Each cylinder a 10 s window (its own offset) of simulated runs of the evaluation's
+    moves at 8-31 MPa, with Table 2's sensor noise: what a face's logs look like."""
+    runs = [Plant(circuit, supply_pressure=p, seed=60 + i).run(accuracy.MOVES)[0]
+            for i, p in enumerate((8e6, 14e6, 20e6, 26e6, 31e6))]
+    cmd, p_in, p_out = (np.empty((m, n)) for _ in range(3))
+    for j in range(n):
+        r = runs[j % len(runs)]
+        k = (j * 997) % (len(r.time) - m)
+        cmd[:, j], p_in[:, j], p_out[:, j] = (r.valve_cmd[k:k + m], r.measured["p_in"][k:k + m],
+                                             r.measured["p_out"][k:k + m])
+    return cmd, p_in, p_out
+
+
+def speed(cal, circuit):
+    """Per input: batch through ``update`` ((M, N) time-major in, the layout change and fresh
+    outputs included), the compiled loop alone (cylinder-major, outputs already in memory),
+    and streaming in 10 ms chunks. Medians of 3 (streaming: one pass of 10 s)."""
+    n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
+    t = np.arange(1, m + 1) * 5e-4
+    figures = {}
+    for label, make in (("synthetic", lambda: synthetic_face(n, m)), ("simulated", lambda: simulated_face(circuit, n, m))):
+        cmd, p_in, p_out = make()
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+        est.update(t[:10], cmd[:10], p_in[:10], p_out[:10])  # compile
+        walls = []
+        for _ in range(3):
+            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+            t0 = time.perf_counter()
+            est.update(t, cmd, p_in, p_out)
+            walls.append(time.perf_counter() - t0)
+        batch = n * m / statistics.median(walls)
+        rows = [np.ascontiguousarray(a.T) for a in (cmd, p_in, p_out)]
+        outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
+        walls = []
+        for _ in range(3):
+            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+            t0 = time.perf_counter()
+            EK.run(t, *rows, est.prm, est.state, *outs)
+            walls.append(time.perf_counter() - t0)
+        loop = n * m / statistics.median(walls)
+        del rows, outs
+        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+        chunk = 20  # 10 ms at 2 kHz
         t0 = time.perf_counter()
-        est.update(t, cmd, p_in, p_out)
-        walls.append(time.perf_counter() - t0)
-    batch_rate = n * m / statistics.median(walls)
-    est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-    chunk = 20  # 10 ms at 2 kHz
-    t0 = time.perf_counter()
-    for k in range(0, m, chunk):
-        est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
-    wall = time.perf_counter() - t0
-    share = wall / (m * 5e-4)
-    print(f"batch: {batch_rate:.3g} samples/s on one core ({n} cylinders x {m} samples, median of 3)")
-    print(f"streaming {n} cylinders at 2 kHz in 10 ms chunks: {100 * share:.1f} % of one core")
-    return batch_rate, share
+        for k in range(0, m, chunk):
+            est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
+        share = (time.perf_counter() - t0) / (m * 5e-4)
+        print(f"{label} face: batch {batch:.3g} samples/s, compiled loop alone {loop:.3g} samples/s "
+              f"({n} cylinders x {m} samples, one core, median of 3); streaming at 2 kHz in 10 ms chunks "
+              f"{100 * share:.1f} % of one core")
+        figures[label] = {"batch_samples_per_s": batch, "loop_samples_per_s": loop, "streaming_core_share": share}
+    return figures
 
 
 def main(argv=None):
@@ -106,11 +145,10 @@ def main(argv=None):
          for k, v in tuned.delays.items() if k != "delay_pressure"}
     print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from two sensor logs at 10 and "
           f"28 MPa: {d} (ms; slopes ms/MPa)")
-    batch_rate, share = speed(cal)
+    speeds = speed(cal, circuit)
     print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
     acc = measure_accuracy(circuit, cal, tuned, selfcal)
-    figures = {"batch_samples_per_s": batch_rate, "streaming_1500_core_share": share, "accuracy": acc,
-               "delays_ms": d}
+    figures = {"speed": speeds, "accuracy": acc, "delays_ms": d}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
     return figures

@@ -6,7 +6,9 @@
    and by self-calibration from the same logs with the displacement channel removed.
 3. The Table-8-style flow error table (Eq. 32) with the leave-one-out error beside it.
 4. Stroke-estimation accuracy on runs the calibration never saw (other seeds and pressures,
-   partial strokes, holds, reversals, an unknown 20 kN load), against the paper's plain model.
+   partial strokes, holds, reversals, an unknown 20 kN load), against the paper's plain model;
+   self-calibration alone there adds the working cycle at 10 and 28 MPa without a sensor (its
+   partial moves close on the stops).
 5. The control comparison (the quick grid, or the full one).
 6. A self-contained HTML report and a summary for the terminal.
 """
@@ -78,7 +80,8 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
         if sc.supply is not None:
             lines.append(describe_supply(sc.supply))
         report.paragraph(f"{pipe} self-calibration from the same logs without the displacement sensor "
-                         f"(full strokes stop to stop): " + "; ".join(lines) + ".")
+                         f"(full strokes stop to stop, refitted on the closures between stops): "
+                         + "; ".join(lines) + ".")
     point_rows = [dict(r) for f in fits.values() for r in f.rows]
     timings["calibration"] = time.perf_counter() - t
 
@@ -89,7 +92,10 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     train = [Plant(main, supply_pressure=p, seed=s).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}MPa")
              for p, s in ((10e6, 9), (28e6, 8))]
     tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe)[0]
-    cals = {"operating points + identified delays": tuned, "self-calibration alone": selfcal[pipe]}
+    field = [r.as_log(f"{main.name}-{p:g}MPa", displacement=False) for n, p, _, r in sweep if n == main.name]
+    field += accuracy.self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
+    alone = self_calibrate(field, main, pipe)[0]
+    cals = {"operating points + identified delays": tuned, "self-calibration alone": alone}
     runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
     acc_rows = accuracy.stroke_errors(runs, accuracy.estimators(main, cals, pipe))
     timings["estimation accuracy"] = time.perf_counter() - t

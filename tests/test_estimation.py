@@ -234,9 +234,9 @@ def test_the_power_forms_series_matches_the_power(n, d0, u):
     from hydrapos.estimation.kernel import _power
 
     drive = d0 * (1.0 + u)
-    p, a, pa = _power(drive, n, d0, d0**n)
+    p, inv_anchor, p_anchor = _power(drive, n, 1.0 / d0, d0**n)
     assert p == pytest.approx(drive**n, rel=1e-6)
     if abs(u) < 0.099:
-        assert a == d0  # the anchor kept
+        assert inv_anchor == 1.0 / d0  # the anchor kept
     elif abs(u) > 0.101:
-        assert (a, pa) == (drive, p)  # beyond 10 %: exact, and the new anchor
+        assert (inv_anchor, p_anchor) == (1.0 / drive, p)  # beyond 10 %: exact, and the new anchor

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 # parameter columns
@@ -51,33 +52,33 @@ def _posterior(prior, var, n, s, ss, dt, bias2):
 
 
 @njit(cache=True, inline="always")
-def _power(drive, n, d0, p0):
+def _power(drive, n, inv_d0, p0):
     """``drive**n`` and the anchor it was taken from: where ``drive`` is within ±10 % of the
-    anchor ``d0`` (``p0 = d0**n``), p0·(1 + u)^n by its Taylor series to u⁴, u = drive/d0 − 1;
-    the remainder is C(n, 5)·u⁵·(1 + ξ)^(n−5), below 1e-6 relative for 0 < n ≤ 1 (|C(n, 5)| ≤
-    0.03, |u|⁵ ≤ 1e-5, (1 + ξ)^(n−5) ≤ 0.9^−5 = 1.7). Otherwise exactly, and it becomes the
-    anchor. Within a move the drive changes by the pressure noise, so an exp and a log are paid
-    now and then instead of at every sample."""
-    u = drive / d0 - 1.0
+    anchor d0 (given as ``inv_d0 = 1/d0``, ``p0 = d0**n``), p0·(1 + u)^n by its Taylor series
+    to u⁴, u = drive/d0 − 1; the remainder is C(n, 5)·u⁵·(1 + ξ)^(n−5), below 1e-6 relative
+    for 0 < n ≤ 1 (|C(n, 5)| ≤ 0.03, |u|⁵ ≤ 1e-5, (1 + ξ)^(n−5) ≤ 0.9^−5 = 1.7). Otherwise
+    exactly, and it becomes the anchor. Within a move the drive changes by the pressure noise,
+    so an exp and a log are paid now and then instead of at every sample."""
+    u = drive * inv_d0 - 1.0
     if abs(u) <= POW_SPAN:
         c2 = n * (n - 1.0) * 0.5
         c3 = c2 * (n - 2.0) / 3.0
         c4 = c3 * (n - 3.0) * 0.25
-        return p0 * (1.0 + u * (n + u * (c2 + u * (c3 + u * c4)))), d0, p0
+        return p0 * (1.0 + u * (n + u * (c2 + u * (c3 + u * c4)))), inv_d0, p0
     p = math.exp(n * math.log(drive))
-    return p, drive, p
+    return p, 1.0 / drive, p
 
 
 @njit(cache=True, inline="always")
-def _flow(k, force, n, a_in, a_out, p_in, p_out, d0, p0):
+def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     """Q = k·max(A_in·p_in − A_out·p_out − F, 0)^n (Eqs. 15, 27), and the power's anchor."""
     drive = a_in * p_in - a_out * p_out - force
     if drive <= 0.0:
-        return 0.0, d0, p0
+        return 0.0, inv_d0, p0
     if n == 0.5:
-        return k * math.sqrt(drive), d0, p0
-    p, d0, p0 = _power(drive, n, d0, p0)
-    return k * p, d0, p0
+        return k * math.sqrt(drive), inv_d0, p0
+    p, inv_d0, p0 = _power(drive, n, inv_d0, p0)
+    return k * p, inv_d0, p0
 
 
 @njit(cache=True)
@@ -102,23 +103,35 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         return -1
     t_prev = state[0, T_LAST]
     have = state[0, HAVE_T] > 0.0
-    for i in range(m):  # one time axis for all cylinders: check it once
+    steps = np.empty(m)  # one time axis for all cylinders: check it and take its steps once
+    for i in range(m):
         if have and not time[i] > t_prev:
             return i
+        steps[i] = time[i] - t_prev if have else 0.0
         t_prev = time[i]
         have = True
+    # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
+    gain_f, gain_d, gain_h = np.empty(m), np.empty(m), np.empty(m)
+    taus = np.full(3, -1.0)
     for j in range(n):
         pr = prm[j]
+        if pr[TAU_F] != taus[0] or pr[TAU_D] != taus[1] or pr[TAU_HOLD] != taus[2]:
+            taus[0], taus[1], taus[2] = pr[TAU_F], pr[TAU_D], pr[TAU_HOLD]
+            for i in range(m):
+                gain_f[i] = steps[i] / (taus[0] + steps[i])
+                gain_d[i] = steps[i] / (taus[1] + steps[i])
+                gain_h[i] = steps[i] / (taus[2] + steps[i])
         k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
         k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
         stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
-        tau_f, tau_d, frac, min_drop = pr[TAU_F], pr[TAU_D], pr[STOP_FRAC], pr[STOP_MIN_DROP]
+        inv_ain_e, inv_ain_r = 1.0 / ain_e, 1.0 / ain_r
+        frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
         min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
         on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
         s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
         p_ref = pr[DELAY_P_REF]
         sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
-        tau_hold, hold_settle, load_frac, load_t0 = pr[TAU_HOLD], pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
+        hold_settle, load_frac, load_t0 = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
         load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
         observe = sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
         st = state[j]
@@ -133,7 +146,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         for i in range(m):
             t = time[i]
             flag = 0
-            dt = t - t_last if have_t > 0.0 else 0.0
+            dt = steps[i]
             t_last = t
             have_t = 1.0
             # the valve acts on a command after its response time (per direction); a reversal
@@ -160,7 +173,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                         c_new = raw
             pi = p_in[j, i]
             po = p_out[j, i]
-            good = math.isfinite(pi) and math.isfinite(po) and -0.5e6 <= pi <= p_max and -0.5e6 <= po <= p_max
+            # in range (a NaN compares false)
+            good = (pi >= -0.5e6) & (pi <= p_max) & (po >= -0.5e6) & (po <= p_max)
             if c_new != c:  # a new effective command: a new move (or a hold)
                 if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
                     flag |= NO_HOLD_REFERENCE
@@ -189,7 +203,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 # reference of the stop detector and of the supply relation
                 if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
                     n_hold += 1.0  # a plain mean of the first samples, then a running one
-                    w = max(dt / (tau_hold + dt), 1.0 / n_hold)
+                    w = gain_h[i] if n_hold * gain_h[i] >= 1.0 else 1.0 / n_hold
                     p_hold += w * (pi - p_hold)
                     have_hold = 1.0
             elif at_stop > 0.0:
@@ -204,10 +218,10 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                         q, pw_d, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_d, pw_p)
                     q_last = q
                     # stop detector: the drop along the supply line (hold level - p_in) vanishes
-                    p_filt += dt / (tau_f + dt) * (pi - p_filt)
+                    p_filt += gain_f[i] * (pi - p_filt)
                     if have_hold > 0.0:
                         d = p_hold - p_filt
-                        d_slow += dt / (tau_d + dt) * (d - d_slow)
+                        d_slow += gain_d[i] * (d - d_slow)
                         if t_move > min_time and d_slow > d_peak:
                             d_peak = d_slow
                         below = t_move > 2.0 * min_time and d < frac * d_peak
@@ -283,8 +297,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 else:
                     q = q_last  # hold the last good flow through a dropout
                 if q > 0.0:
-                    a_in = ain_e if c > 0.0 else ain_r
-                    dx = q / a_in * dt
+                    dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
                     if observe and good:  # the move's sensitivity of x to the load, dx/dload
                         if c > 0.0:
                             drive = ain_e * pi - aout_e * po - f_e - load

@@ -32,7 +32,7 @@ def test_wave_time_is_half_the_openings_round_trip():
 def test_detection_lag_extrapolates_the_rise_back_to_its_onset():
     """A trace by hand: steady at 18 MPa (noise 0.03 MPa), rising at 50 MPa/s from 1.000 s,
     the stop detected at 1.080 s, the wave 15 ms: the piston arrived at 0.985 s, so the
-    detection came 95 ms after it. A 4 σ threshold alone would say ~83 ms."""
+    detection came 95 ms after it. A 3 σ threshold alone would say ~85 ms."""
     rng = np.random.default_rng(1)
     t = np.arange(0, 1.2, 1 / RATE)
     p = 18e6 + 0.03e6 * rng.standard_normal(len(t)) + np.where(t > 1.0, 50e6 * (t - 1.0), 0.0)
@@ -52,7 +52,7 @@ def logs_and_runs(dn20):
 
 def test_measured_detection_lags_against_the_true_arrivals(dn20, logs_and_runs):
     """Each closure's last move: its measured lag against the simulator's true arrival.
-    Measured: 0-10 ms short (a reflection can make one 7 ms long); bound 15 ms."""
+    Measured: 9 ms short to 6 ms long (mean 1 ms short); bound 15 ms."""
     logs, runs = logs_and_runs
     cal0, _ = self_calibrate(logs, dn20, "DN20", closures=False)
     _, fit = fit_closures(logs, cal0, dn20.cylinder.stroke, "DN20")
@@ -71,7 +71,7 @@ def test_measured_detection_lags_against_the_true_arrivals(dn20, logs_and_runs):
 def test_self_calibration_alone_estimates_unseen_partial_moves(dn20, logs_and_runs, supply_mpa, bound_mm):
     """Round trip with no displacement sensor anywhere: calibrate on the logs above, estimate
     an unseen run (other seed and pressure; partial moves, holds, full strokes) against the
-    true stroke. Measured worst: 7.8 mm at 7 MPa and 13.7 mm at 20 MPa with the closures;
+    true stroke. Measured worst: 7.2 mm at 7 MPa and 12.9 mm at 20 MPa with the closures;
     15.6 and 28.7 mm from the full strokes alone (default delays, a long flow window)."""
     logs, _ = logs_and_runs
     r = Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=77).run(UNSEEN)[0]

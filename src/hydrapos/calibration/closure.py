@@ -44,6 +44,7 @@ from hydrapos.sim.sensors import moving_average
 DIRECTIONS = ("extend", "retract")
 DELAY_BOUNDS = (0.0, 0.4)  # s: a stop delay
 LAG_BOUNDS = (-0.05, 0.4)  # s: from arrival to the detected stop
+RISE = (3.0, 6.0)  # σ: the two crossings of the rise after an arrival that are extrapolated to its onset
 FAST = 0.005  # s: running mean of p_in for the wave and arrival signatures
 STEADY = (0.6, 0.3)  # s before a detected stop: where the drop's level before the arrival is read
 
@@ -116,8 +117,8 @@ def _wave_time(t, fast, runs) -> float:
 def _detection_lag(t, fast, det, wave) -> float:
     """How long after the piston arrived the estimator detected the stop at sample ``det``:
     the inlet pressure leaves its level one wave travel after the arrival. Where its 5 ms mean
-    last rose through 4 σ and 8 σ above the level it held 0.6-0.3 s before the detection, the
-    rise is extrapolated back to the level (a threshold alone would see it 10 ms late). NaN
+    last rose through 3 σ and 6 σ above the level it held 0.6-0.3 s before the detection, the
+    rise is extrapolated back to the level (a threshold alone would see it ~10 ms late). NaN
     where the level cannot be read or the pressure never rose (then the fit finds the lag)."""
     steady = (t > t[det] - STEADY[0]) & (t < t[det] - STEADY[1])
     if steady.sum() < 20 or not np.isfinite(wave):
@@ -130,10 +131,10 @@ def _detection_lag(t, fast, det, wave) -> float:
             k -= 1
         return k
 
-    k4, k8 = last_below(4.0), last_below(8.0)
-    if det - k4 < 2 or t[k4] < t[det] - STEADY[1]:
+    low, high = last_below(RISE[0]), last_below(RISE[1])
+    if det - low < 2 or t[low] < t[det] - STEADY[1]:
         return np.nan
-    onset = t[k4] - (t[k8] - t[k4])
+    onset = t[low] - (t[high] - t[low])
     return float(t[det] - onset + wave)
 
 

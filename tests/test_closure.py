@@ -26,7 +26,7 @@ def test_wave_time_is_half_the_openings_round_trip():
     p += np.where((t > 0.5) & (t < 0.6), -3e6 * np.exp(-((t - 0.530) / 0.004) ** 2), 0.0)
     p += np.where((t > 0.5) & (t < 0.7), 2e6 * np.exp(-((t - 0.560) / 0.004) ** 2), 0.0)
     runs = [(int(0.5 * RATE), int(1.5 * RATE))]
-    assert _wave_time(t, p, runs) == pytest.approx(0.015, abs=1e-3)
+    assert _wave_time(t, p, runs, RATE) == pytest.approx(0.015, abs=1e-3)
 
 
 def test_detection_lag_extrapolates_the_rise_back_to_its_onset():

@@ -285,15 +285,17 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
             sig = f" +/- {m.force_sigma / 1e3:.2f}" if m.force_sigma else " (assumed)"
             click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
                        f"F = {m.force / 1e3:.2f}{sig} kN")
+        source = " full strokes:"  # what the supply relation was fitted on
         try:
             cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe)
             click.echo(describe_closures(closure_fit, pipe))
+            source = " moves (their steady parts):"
         except CalibrationError as e:
             click.echo(f"no refit on closures ({e}): the full strokes' fit stands")
         if cal.supply is not None:
             from hydrapos.calibration.supply import describe_supply
 
-            click.echo(describe_supply(cal.supply).replace(" moves:", " full strokes:"))
+            click.echo(describe_supply(cal.supply).replace(" moves:", source))
     else:
         fit = calibrate_points(points_from_logs(data, circuit, pipe), circuit)
         cal = fit.calibration

@@ -34,12 +34,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from hydrapos.calibration.model import Calibration, CalibrationError
+from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.calibration.strokes import _hold_level, _moves
+from hydrapos.calibration.supply import fit_supply_points
 from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
 from hydrapos.sim.sensors import moving_average
-
-
 
 DIRECTIONS = ("extend", "retract")
 DELAY_BOUNDS = (0.0, 0.4)  # s: a stop delay
@@ -76,12 +76,11 @@ class Closure:
 
 @dataclass(frozen=True)
 class ClosureFit:
-    """What the closures gave: per direction k, F, δ_on, δ_off and the detector's lag L [s]; the
-    closures' RMS residual [m] before and after the fit, and the largest after."""
+    """What the closures gave: per direction the flow model, δ_on, δ_off and the detector's lag
+    L [s]; the closures' RMS residual [m] before and after the fit, and the largest after."""
 
     closures: list[Closure]
-    k: dict[str, float]
-    force: dict[str, float]
+    models: dict[str, FlowModel]  # per direction, with the standard errors of k and F
     delay_on: dict[str, float]
     delay_off: dict[str, float]
     lag: dict[str, float]  # the detection's lag behind the arrival, median of the measured ones per direction
@@ -91,20 +90,14 @@ class ClosureFit:
     worst_after: float
 
 
-def _runs(cmd: np.ndarray) -> list[tuple[int, int]]:
-    """(first, end) sample indices of the runs of one non-zero command."""
-    edges = np.flatnonzero(np.diff(cmd)) + 1
-    bounds = np.r_[0, edges, len(cmd)]
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if cmd[a] != 0]
-
-
-def _wave_time(t, fast, runs) -> float:
+def _wave_time(t, fast, runs, rate) -> float:
     """The pressure wave's travel time along the hose [s]: when a valve opens the inlet
     pressure dips, the wave runs to the closed cylinder and back, and returns as a peak; half
-    the dip-to-peak time, the median over the moves that start from rest. NaN without one."""
+    the dip-to-peak time (within 0.2 s of the command), the median over the moves that start
+    from rest. NaN without one."""
     halves = []
     for a, _ in runs:
-        seg = fast[a:a + int(0.2 / np.median(np.diff(t[:100])))]
+        seg = fast[a:a + int(0.2 * rate)]
         if a == 0 or len(seg) < 20:
             continue
         dip = int(np.argmin(seg[: len(seg) // 2 + 1]))
@@ -146,10 +139,10 @@ def find_closures(logs: list[Log], calibration: Calibration, stroke: float, pipe
         est = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe)
         o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
         detected = np.flatnonzero(o["flags"] & FLAGS["stop_detected"])
-        runs = _runs(log.valve_cmd)
+        runs = _moves(log.valve_cmd)
         t = log.time
         fast = moving_average(_filled(log.channels["p_in"]), max(1, int(FAST * log.sample_rate)))
-        wave = _wave_time(t, fast, runs)
+        wave = _wave_time(t, fast, runs, log.sample_rate)
         for prev, det in zip(detected[:-1], detected[1:]):
             moves = []
             at_stop = int(log.valve_cmd[prev])  # the direction of the stop the closure starts at
@@ -244,11 +237,12 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     theta = theta0.copy()
     theta[free] = fit.x
     p, lag = unpack(theta)
+    sigma = _standard_errors(fit, free)
     new_models = dict(calibration.models)
-    for d, m in models.items():
+    for j, (d, m) in enumerate(models.items()):
         n = sum(1 for c in closures for mv in c.moves if _direction(mv) == d)
         new_models[(m.pipe, d)] = replace(m, form="orifice", exponent=0.5, k=p["k"][d], force=p["F"][d],
-                                          k_sigma=0.0, force_sigma=0.0, n_points=n)
+                                          k_sigma=p["k"][d] * sigma[j], force_sigma=1e3 * sigma[2 + j], n_points=n)
     new_delays = {"delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
                   "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
     source = (calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"
@@ -257,9 +251,26 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     measured = {d: float(np.median(lags)) if (lags := [m.lag for c in closures for m in c.moves
                                                        if m.final and _direction(m) == d and np.isfinite(m.lag)])
                 else np.nan for d in DIRECTIONS}
-    return cal, ClosureFit(closures, p["k"], p["F"], p["on"], p["off"], measured, lag if unmeasured else np.nan,
-                           _rms(before), _rms(fit.fun),
-                           float(np.max(np.abs(fit.fun))))
+    fitted = {d: new_models[(m.pipe, d)] for d, m in models.items()}
+    return cal, ClosureFit(closures, fitted, p["on"], p["off"], measured, lag if unmeasured else np.nan,
+                           _rms(before), _rms(fit.fun), float(np.max(np.abs(fit.fun))))
+
+
+def _standard_errors(fit, free) -> np.ndarray:
+    """Each parameter's standard error from the fit's Jacobian (the residuals' variance over
+    the degrees of freedom); 0 for the fixed ones, NaN when there are no degrees left."""
+    out = np.zeros(len(free))
+    dof = len(fit.fun) - int(free.sum())
+    if dof <= 0:
+        out[free] = np.nan
+        return out
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac) * float(fit.fun @ fit.fun) / dof
+    except np.linalg.LinAlgError:
+        out[free] = np.nan
+        return out
+    out[free] = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return out
 
 
 def _supply(logs, closures, calibration, pipe, lag_fitted):
@@ -267,9 +278,6 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
     its steady part (0.5 s after the command to 0.2 s before it ends, or before the arrival)
     gives the drop below the hold level and the model's mean flow there (the load observer
     compares exactly these two). None with fewer than two such moves."""
-    from hydrapos.calibration.strokes import _hold_level
-    from hydrapos.calibration.supply import fit_supply_points
-
     drops, flows = [], []
     for c in closures:
         for m in c.moves:
@@ -298,9 +306,10 @@ def describe_closures(fit: ClosureFit, pipe: str) -> str:
              f"RMS {fit.rms_before * 1e3:.2f} -> {fit.rms_after * 1e3:.2f} mm, worst {fit.worst_after * 1e3:.2f} mm"]
     for d in DIRECTIONS:
         lag = fit.lag[d] if np.isfinite(fit.lag[d]) else fit.lag_fitted
-        lines.append(f"{pipe} {d:8s} from closures: k = {fit.k[d]:.4g} m3/s/sqrt(N), F = {fit.force[d] / 1e3:.2f} kN, "
-                     f"delay on {fit.delay_on[d] * 1e3:.0f} ms, off {fit.delay_off[d] * 1e3:.0f} ms; "
-                     f"stops detected {lag * 1e3:.0f} ms after the arrival")
+        m = fit.models[d]
+        lines.append(f"{pipe} {d:8s} from closures: k = {m.k:.4g} +/- {m.k_sigma:.2g} m3/s/sqrt(N), "
+                     f"F = {m.force / 1e3:.2f} +/- {m.force_sigma / 1e3:.2f} kN, delay on {fit.delay_on[d] * 1e3:.0f} "
+                     f"ms, off {fit.delay_off[d] * 1e3:.0f} ms; stops detected {lag * 1e3:.0f} ms after the arrival")
     return "\n".join(lines)
 
 

@@ -234,6 +234,8 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
 
     before = residuals(theta0[free])
     fit = least_squares(residuals, theta0[free], bounds=(lower[free], upper[free]), x_scale="jac", diff_step=1e-4)
+    if not _rms(fit.fun) < _rms(before):
+        raise CalibrationError(f"the closures' fit did not lower their residual ({_rms(before) * 1e3:.2f} mm RMS)")
     theta = theta0.copy()
     theta[free] = fit.x
     p, lag = unpack(theta)

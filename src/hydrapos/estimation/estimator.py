@@ -211,12 +211,7 @@ class StrokeEstimator:
         m = len(time)
 
         def cylinder_major(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
-            a = np.asarray(a, dtype=float).reshape(m, -1)
-            if a.shape[1] == 1:  # one cylinder: a row already
-                return np.ascontiguousarray(a.reshape(1, m))
-            out = np.empty(a.shape[::-1])
-            EK.cylinder_major(a, out)
-            return out
+            return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(m, -1).T)
 
         cmd, pin, pout = cylinder_major(valve_cmd), cylinder_major(p_in), cylinder_major(p_out)
         if pin.shape[0] != self.n or cmd.shape[0] != self.n or pout.shape[0] != self.n:

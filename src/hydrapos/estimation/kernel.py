@@ -81,18 +81,6 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     return k * p, inv_d0, p0
 
 
-@njit(cache=True)
-def cylinder_major(a, out):
-    """``out[j, i] = a[i, j]``, in 32 x 32 tiles (a plain transpose of a (M, N) log touches a new
-    page at every element and runs at a fraction of the memory's speed)."""
-    m, n = a.shape
-    for i0 in range(0, m, 32):
-        for j0 in range(0, n, 32):
-            for j in range(j0, min(j0 + 32, n)):
-                for i in range(i0, min(i0 + 32, m)):
-                    out[j, i] = a[i, j]
-
-
 @njit(cache=True, error_model="numpy")
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose

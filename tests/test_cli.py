@@ -83,7 +83,8 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     assert "http://" not in page and "https://" not in page and "<script" not in page  # ... nothing fetched
     assert {r["estimator"] for r in result["estimation"]} >= {"self-calibration alone", "paper's plain model"}
     assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "pressure-based",
-                                                                "pressure + load observer", "sensor-feedback"}
+                                                                "pressure + load observer", "self-calibrated + load observer",
+                                                                "sensor-feedback"}
     text = format_summary(result)
     assert "stroke estimation" in text and "position control" in text
     on_disk = json.loads((tmp_path / "report" / "summary.json").read_text())

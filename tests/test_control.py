@@ -137,7 +137,7 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary
     assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "pressure + load observer",
-                                                 "sensor-feedback"}
+                                                 "self-calibrated + load observer", "sensor-feedback"}
     for s in summary:
         assert set(s) == {"strategy", "supply_mpa", "n_runs", "mean_error_mm", "p95_error_mm", "max_error_mm",
                           "mean_time_s"}
@@ -145,6 +145,8 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     timed = [s for s in summary if s["strategy"] == "time-based"]
     assert all(s["max_error_mm"] < 9.0 for s in pressure)
     assert all(t["max_error_mm"] > p["max_error_mm"] for t, p in zip(timed, pressure))
+    # no displacement sensor in its calibration at all (measured 7.2 and 6.8 mm): the 1 % target
+    assert all(s["max_error_mm"] < 9.0 for s in summary if s["strategy"] == "self-calibrated + load observer")
     for name in ("runs.csv", "bands.json", "error_vs_pressure.png", "error_distribution.png", "trajectory.png"):
         assert (tmp_path / name).exists(), name
 

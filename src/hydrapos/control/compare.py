@@ -7,7 +7,10 @@ controllers are calibrated once per circuit (pipe layout and valve), on simulate
 logs with a displacement sensor at four pressures (flow models, the supply relation) and one
 sensor log at 18 MPa (the valve's delays; the sensor-feedback controller's run-on from the
 same log), and one more at 15 kN (how the run-on changes with the load, for the controller
-with the load observer). No load of the grid is a load of calibration.
+with the load observer). The self-calibrated controller sees no displacement sensor at all:
+its flow models, delays (its run-on is the stop delay) and supply relation come from the same
+bench logs without the sensor and the working cycle twice at 18 MPa (closures between stops).
+No load of the grid is a load of calibration.
 
 ``quick`` (what the demo and the tests run) is the preset's circuit, two moves and loads 0 and
 20 kN at six pressures; the full grid adds DN10, valve response times 30-150 ms, more moves,
@@ -30,7 +33,7 @@ import numpy as np
 from hydrapos.calibration.delays import identify_delays, identify_run_on
 from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
-from hydrapos.calibration.strokes import points_from_logs
+from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
@@ -39,7 +42,8 @@ from hydrapos.report.figures import pyplot, save
 from hydrapos.sim.plant import Plant, Step
 
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
-STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "sensor-feedback")
+STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer",
+              "sensor-feedback")
 TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 
@@ -87,6 +91,7 @@ class Tuning:
     speeds: tuple[float, float]  # time-based: extend, retract at REFERENCE_MPA [m/s]
     run_on: dict[int, float]  # sensor feedback: identified run-on per direction [s]
     run_on_per_load: tuple[float, float]  # the run-on's change with the load, extend / retract [s/N]
+    self_calibration: Calibration  # from the same logs without their displacement channel
 
 
 TRAINING_LOAD = 15e3  # N: the second identification log's load (none of the grid's loads)
@@ -95,7 +100,8 @@ TRAINING_LOAD = 15e3  # N: the second identification log's load (none of the gri
 def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     """Bench logs with a displacement sensor at four pressures (flow models and the supply
     relation), then one sensor log at 18 MPa (the valve's delays and the run-on) and one more
-    under a 15 kN load (how the run-on changes with the load)."""
+    under a 15 kN load (how the run-on changes with the load). And a self-calibration with no
+    sensor: the same bench logs without it and the working cycle twice at 18 MPa (closures)."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
 
     runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE)[0]
@@ -110,7 +116,10 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     run_on, run_on_loaded = identify_run_on([train]), identify_run_on([loaded])
     per_load = tuple((run_on_loaded[d] - run_on[d]) / TRAINING_LOAD if d in run_on and d in run_on_loaded else 0.0
                      for d in (1, -1))
-    return Tuning(cal, speeds, run_on, per_load)
+    # no sensor at all: the bench logs and the working cycle twice at 18 MPa, without x
+    field = [r.as_log(displacement=False) for r in runs]
+    field.append(Plant(circuit, supply_pressure=18e6, seed=9).run(TRAINING + TRAINING)[0].as_log(displacement=False))
+    return Tuning(cal, speeds, run_on, per_load, self_calibrate(field, circuit, pipe)[0])
 
 
 def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int):
@@ -122,6 +131,8 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
     if strategy == "pressure + load observer":
         return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n, observe_load=True,
                              run_on_per_load=tuning.run_on_per_load)
+    if strategy == "self-calibrated + load observer":  # the delays and run-on from the closures
+        return PressureBased(tuning.self_calibration, stroke, pipe=pipe, n=n, observe_load=True)
     if strategy == "sensor-feedback":
         return SensorFeedback(stroke, tuning.run_on.get(1, 0.05), run_on_retract=tuning.run_on.get(-1), n=n)
     raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")

@@ -22,7 +22,7 @@ N_PARAM = 41
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
- ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_D, POW_P) = range(35)
+ ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P) = range(35)
 N_STATE = 35
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
@@ -130,7 +130,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
             st[LOAD_VAR] = load_sig * load_sig
         s_move, d_level = st[S_MOVE], st[D_LEVEL]
-        pw_d, pw_p = st[POW_D], st[POW_P]
+        pw_inv, pw_p = st[POW_INV], st[POW_P]
         for i in range(m):
             t = time[i]
             flag = 0
@@ -201,9 +201,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 if good:
                     # the load (+ pushes the rod in) opposes extension and helps retraction
                     if c > 0.0:
-                        q, pw_d, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_d, pw_p)
+                        q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
                     else:
-                        q, pw_d, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_d, pw_p)
+                        q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
                     q_last = q
                     # stop detector: the drop along the supply line (hold level - p_in) vanishes
                     p_filt += gain_f[i] * (pi - p_filt)
@@ -267,9 +267,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             load = new
                             # the flow at this sample, with the new load
                             if c > 0.0:
-                                q, pw_d, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_d, pw_p)
+                                q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
                             else:
-                                q, pw_d, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_d, pw_p)
+                                q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
                         t_below = t_below + dt if below else 0.0
                         if d_peak > min_drop and t_below >= stop_hold:
                             target = stroke if c > 0.0 else 0.0
@@ -313,5 +313,5 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
         st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
         st[S_MOVE], st[D_LEVEL] = s_move, d_level
-        st[POW_D], st[POW_P] = pw_d, pw_p
+        st[POW_INV], st[POW_P] = pw_inv, pw_p
     return -1

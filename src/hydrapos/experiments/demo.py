@@ -118,8 +118,9 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     report.heading("3. Position control: final error per strategy, in closed loop on the simulator")
     report.paragraph("Each strategy drives the same moves (both directions, targets from other starts) at 5-31.5 "
                      "MPa, with and without a load none of them was calibrated for; time-based control's speeds "
-                     "are measured at 20 MPa without load. Targets for the pressure-based controller: 95th "
-                     "percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
+                     "are measured at 20 MPa without load. The self-calibrated controller's calibration saw no "
+                     "displacement sensor at all (closures between stops). Targets for the pressure-based "
+                     "controller: 95th percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
     report.table(band_rows, {"strategy": "strategy", "band": "band", "n_runs": "runs",
                              "p95_error_mm": "95th pct [mm]", "max_error_mm": "worst [mm]",
                              "target_p95_mm": "target [mm]"}, 1,
@@ -160,10 +161,10 @@ def format_summary(result: dict) -> str:
     lines.append(accuracy.format_errors(result["estimation"]))
     lines.append("")
     lines.append("position control, final error (closed loop):")
-    lines.append(f"  {'strategy':26s} {'band':12s} {'runs':>4s} {'p95':>8s} {'worst':>8s} {'target':>7s}")
+    lines.append(f"  {'strategy':32s} {'band':12s} {'runs':>4s} {'p95':>8s} {'worst':>8s} {'target':>7s}")
     for b in result["control_bands"]:
         ok = "met" if b["p95_error_mm"] <= b["target_p95_mm"] else "NOT met"
-        lines.append(f"  {b['strategy']:26s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
+        lines.append(f"  {b['strategy']:32s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
                      f"{b['max_error_mm']:8.1f} {b['target_p95_mm']:7.0f}  {ok}")
     t = result["timings_s"]
     lines.append("")

@@ -117,8 +117,9 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     per_load = tuple((run_on_loaded[d] - run_on[d]) / TRAINING_LOAD if d in run_on and d in run_on_loaded else 0.0
                      for d in (1, -1))
     # no sensor at all: the bench logs and the working cycle twice at 18 MPa, without x
-    field = [r.as_log(displacement=False) for r in runs]
-    field.append(Plant(circuit, supply_pressure=18e6, seed=9).run(TRAINING + TRAINING)[0].as_log(displacement=False))
+    from hydrapos.experiments.accuracy import self_calibration_logs
+
+    field = [r.as_log(displacement=False) for r in runs] + self_calibration_logs(circuit, ((18e6, 9),))
     return Tuning(cal, speeds, run_on, per_load, self_calibrate(field, circuit, pipe)[0])
 
 

@@ -27,7 +27,8 @@ BANDS = {"5-10 MPa": ((5.5e6, 7.5e6, 9.5e6), 18e-3), "10-31.5 MPa": ((11e6, 16e6
 
 
 def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
-    """Logs without a displacement sensor of the working cycle twice at 10 and 28 MPa (the
+    """Logs without a displacement sensor of the working cycle twice (partial moves in both
+    directions between full strokes) at each (pressure [Pa], seed), by default 10 and 28 MPa (the
     pressures and seeds of the delays' identification logs): self-calibration's field data."""
     from hydrapos.control.compare import TRAINING
 

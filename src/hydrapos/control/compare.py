@@ -198,7 +198,6 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
     ``runs.csv``, ``summary.json``, ``bands.json`` and the figures (``error_vs_pressure.png``,
     ``error_distribution.png``, ``trajectory.png``) into ``out``; return the summary."""
     import pandas as pd
-    from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -208,8 +207,7 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
         groups.setdefault((c.circuit, c.valve_ms, c.seed), []).append(c)
     made: dict[tuple, Circuit] = {}
     tunings: dict[tuple, Tuning] = {}
-    for name, valve in tqdm(dict.fromkeys(k[:2] for k in groups), desc="calibrate", unit="circuit", disable=None,
-                            leave=False):
+    for name, valve in _progress(dict.fromkeys(k[:2] for k in groups), desc="calibrate", unit="circuit"):
         base = circuits[name]
         made[(name, valve)] = circ = with_valve_response(base, valve * 1e-3) if valve > 0 else base
         tunings[(name, valve)] = calibrate_for(circ, circ.pipe_label)
@@ -220,10 +218,9 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
     kept: dict = {}
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            parts = list(tqdm(pool.map(run_group, jobs), total=len(jobs), desc="compare", unit="group",
-                              disable=None, leave=False))
+            parts = list(_progress(pool.map(run_group, jobs), total=len(jobs), desc="compare", unit="group"))
     else:
-        parts = [run_group(j) for j in tqdm(jobs, desc="compare", unit="group", disable=None, leave=False)]
+        parts = [run_group(j) for j in _progress(jobs, desc="compare", unit="group")]
     for r, k in parts:
         rows += r
         kept.update(k)
@@ -237,6 +234,17 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
     if kept:
         _figure_trajectory(kept, out / "trajectory.png")
     return summary
+
+
+def _progress(iterable, **kw):
+    """A progress bar on standard error; into a log (not a terminal) a line a minute, so that an
+    hour of the full grid under nohup or CI still says how far it got."""
+    import sys
+
+    from tqdm import tqdm
+
+    tty = sys.stderr.isatty()
+    return tqdm(iterable, leave=False, mininterval=0.1 if tty else 60.0, ascii=not tty, **kw)
 
 
 def trajectory_condition(conditions: list[Condition]) -> Condition:

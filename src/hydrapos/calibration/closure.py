@@ -47,6 +47,7 @@ LAG_BOUNDS = (-0.05, 0.4)  # s: from arrival to the detected stop
 RISE = (3.0, 6.0)  # σ: the two crossings of the rise after an arrival that are extrapolated to its onset
 FAST = 0.005  # s: running mean of p_in for the wave and arrival signatures
 STEADY = (0.6, 0.3)  # s before a detected stop: where the drop's level before the arrival is read
+SUPPLY_FROM, SUPPLY_MIN = 0.5, 0.3  # s: a move's steady part for the supply relation starts, and lasts at least
 
 
 @dataclass(frozen=True)
@@ -287,9 +288,9 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
             t = log.time
             a = int(np.searchsorted(t, m.start))
             end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
-            steady = (t >= m.start + 0.5) & (t <= end - 0.2)
+            steady = (t >= m.start + SUPPLY_FROM) & (t <= end - 0.2)
             hold = _hold_level(log, a)
-            if steady.sum() < int(0.3 * log.sample_rate) or not np.isfinite(hold):
+            if steady.sum() < int(SUPPLY_MIN * log.sample_rate) or not np.isfinite(hold):
                 continue
             model = calibration.model(pipe, _direction(m))
             p_in, p_out = log.channels["p_in"][steady], log.channels["p_out"][steady]

@@ -48,6 +48,7 @@ RISE = (3.0, 6.0)  # σ: the two crossings of the rise after an arrival that are
 FAST = 0.005  # s: running mean of p_in for the wave and arrival signatures
 STEADY = (0.6, 0.3)  # s before a detected stop: where the drop's level before the arrival is read
 SUPPLY_FROM, SUPPLY_MIN = 0.5, 0.3  # s: a move's steady part for the supply relation starts, and lasts at least
+SUPPLY_HOLD = 1.0  # s of hold before such a move: after a stop the supply pressure takes > 0.5 s to settle
 
 
 @dataclass(frozen=True)
@@ -289,7 +290,8 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
             a = int(np.searchsorted(t, m.start))
             end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
             steady = (t >= m.start + SUPPLY_FROM) & (t <= end - 0.2)
-            hold = _hold_level(log, a)
+            settled = a >= int(SUPPLY_HOLD * log.sample_rate) and not log.valve_cmd[a - int(SUPPLY_HOLD * log.sample_rate):a].any()
+            hold = _hold_level(log, a) if settled else np.nan
             if steady.sum() < int(SUPPLY_MIN * log.sample_rate) or not np.isfinite(hold):
                 continue
             model = calibration.model(pipe, _direction(m))

@@ -118,7 +118,7 @@ def test_supply_relation_from_sensor_logs_and_from_full_strokes(dn20, runs):
     (by hand above), at 100 and 250 L/min. From the displacement sensor within 3 % (measured
     0.7-1.5 %); from full strokes alone within 6 % (measured 4.7-5.3 % high: over a stroke the
     supply also fills the vented inlet hose to working pressure, ~1 % more volume, and the
-    flow window runs long); against the closures' flow model within 2 % (measured 0.8-1.0 %)."""
+    flow window runs long); against the closures' flow model within 2 % (measured 0.9-1.0 %)."""
     from_points = points_from_logs([_log(r, True) for r in runs], dn20, "DN20")
     from hydrapos.calibration.points import calibrate_points
 

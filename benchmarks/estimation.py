@@ -33,7 +33,7 @@ import numpy as np
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
-from hydrapos.control.compare import TRAINING
+from hydrapos.control.compare import TRAINING, self_calibration_logs
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.estimation import kernel as EK
 from hydrapos.experiments import accuracy
@@ -53,7 +53,7 @@ def calibrate(circuit):
     logs = [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}")
             for p, seed in ((10e6, 9), (28e6, 8))]
     tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
-    field = [r.as_log(displacement=False) for _, _, _, r in runs] + accuracy.self_calibration_logs(circuit)
+    field = [r.as_log(displacement=False) for _, _, _, r in runs] + self_calibration_logs(circuit)
     selfcal = self_calibrate(field, circuit, "DN20")[0]
     return cal, tuned, selfcal
 

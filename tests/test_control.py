@@ -145,7 +145,7 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     timed = [s for s in summary if s["strategy"] == "time-based"]
     assert all(s["max_error_mm"] < 9.0 for s in pressure)
     assert all(t["max_error_mm"] > p["max_error_mm"] for t, p in zip(timed, pressure))
-    # no displacement sensor in its calibration at all (measured 7.2 and 6.8 mm): the 1 % target
+    # no displacement sensor in its calibration at all (measured 5.8 and 4.4 mm): the 1 % target
     assert all(s["max_error_mm"] < 9.0 for s in summary if s["strategy"] == "self-calibrated + load observer")
     for name in ("runs.csv", "bands.json", "error_vs_pressure.png", "error_distribution.png", "trajectory.png"):
         assert (tmp_path / name).exists(), name

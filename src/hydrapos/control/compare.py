@@ -48,6 +48,14 @@ TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 
 
+def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
+    """Logs without a displacement sensor of the working cycle twice (partial moves in both
+    directions between full strokes) at each (pressure [Pa], seed), by default 10 and 28 MPa (the
+    pressures and seeds of the delays' identification logs): self-calibration's field data."""
+    return [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING + TRAINING)[0]
+            .as_log(f"cycle-{p / 1e6:g}MPa", displacement=False) for p, seed in pressures]
+
+
 @dataclass(frozen=True)
 class Condition:
     supply_mpa: float
@@ -117,8 +125,6 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     per_load = tuple((run_on_loaded[d] - run_on[d]) / TRAINING_LOAD if d in run_on and d in run_on_loaded else 0.0
                      for d in (1, -1))
     # no sensor at all: the bench logs and the working cycle twice at 18 MPa, without x
-    from hydrapos.experiments.accuracy import self_calibration_logs
-
     field = [r.as_log(displacement=False) for r in runs] + self_calibration_logs(circuit, ((18e6, 9),))
     return Tuning(cal, speeds, run_on, per_load, self_calibrate(field, circuit, pipe)[0])
 

@@ -16,8 +16,9 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
 
 Safety in every one (:class:`Controller`): one command per cylinder (never both solenoids); a
 maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen for 25 ms away
-from 0, where a sensor clips a tank pressure) de-energises that valve and latches its ``fault``; a target short of a stop is never driven
-into (targets must lie inside the stroke, and every cut-off aims at the target).
+from 0, where a sensor clips a tank pressure) de-energises that valve and latches its
+``fault``; a target short of a stop is never driven into (targets must lie inside the stroke,
+and every cut-off aims at the target).
 """
 
 from __future__ import annotations

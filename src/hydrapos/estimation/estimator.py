@@ -77,10 +77,10 @@ class EstimatorSettings:
       samples plus the supply relation's own error as a load, err·drive/n, err² = rel² +
       (abs/d)²: the fit's own error model where it has one (``SupplyModel.rel_sigma`` at least
       0.3 %, ``drop_sigma`` at least 2 kPa), else ``supply_error`` 1 % and
-      ``supply_drop_error`` 8 kPa (the hold level's and the fit's error at small drops). That error is small at 5 MPa
-      and large at 30 MPa, where a load matters less to the flow. The part of the move
-      already integrated is corrected to the new load (first order). Bounded by
-      ``load_max`` 300 kN;
+      ``supply_drop_error`` 8 kPa (the hold level's and the fit's error at small drops). That
+      error is small at 5 MPa and large at 30 MPa, where a load matters less to the flow. The
+      part of the move already integrated is corrected to the new load (first order). Bounded
+      by ``load_max`` 300 kN;
     - ``tau_hold`` 0.5 s: the mean of the supply pressure at rest (0.1 MPa noise falls to
       0.002 MPa, 0.5 % of the smallest supply drop of the DN20 preset), read from
       ``hold_settle`` 0.6 s after the valve closed: the water hammer in the supply line rings

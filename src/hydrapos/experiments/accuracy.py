@@ -26,16 +26,6 @@ MOVES = [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), S
 BANDS = {"5-10 MPa": ((5.5e6, 7.5e6, 9.5e6), 18e-3), "10-31.5 MPa": ((11e6, 16e6, 22e6, 27e6, 31.5e6), 9e-3)}
 
 
-def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
-    """Logs without a displacement sensor of the working cycle twice (partial moves in both
-    directions between full strokes) at each (pressure [Pa], seed), by default 10 and 28 MPa (the
-    pressures and seeds of the delays' identification logs): self-calibration's field data."""
-    from hydrapos.control.compare import TRAINING
-
-    return [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING + TRAINING)[0]
-            .as_log(f"cycle-{p / 1e6:g}MPa", displacement=False) for p, seed in pressures]
-
-
 def plain_models(circuit: Circuit) -> tuple[FlowModel, FlowModel]:
     """The paper's Eqs. (15) and (27) with F = 0 and k from the structure of Eqs. (11), (14),
     (24), (26): filter, valve, check valve, breaker (no hoses)."""

@@ -23,7 +23,7 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points, format_table, write_report
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
-from hydrapos.control.compare import TRAINING, compare
+from hydrapos.control.compare import TRAINING, compare, self_calibration_logs
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
@@ -93,7 +93,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
              for p, s in ((10e6, 9), (28e6, 8))]
     tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe)[0]
     field = [r.as_log(f"{main.name}-{p:g}MPa", displacement=False) for n, p, _, r in sweep if n == main.name]
-    field += accuracy.self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
+    field += self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
     alone = self_calibrate(field, main, pipe)[0]
     cals = {"operating points + identified delays": tuned, "self-calibration alone": alone}
     runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))

@@ -14,8 +14,8 @@ import numpy as np
 
 from hydrapos.params import Circuit, load_preset
 from hydrapos.physics.operating_point import solve
-from hydrapos.sim.plant import Plant, Step
 from hydrapos.report.figures import pyplot, save
+from hydrapos.sim.plant import Plant, Step
 from hydrapos.sim.result import SimResult
 from hydrapos.units import LPM, MPA, from_si
 

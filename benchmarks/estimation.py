@@ -95,32 +95,32 @@ def simulated_face(circuit, n, m):
 
 
 def speed(cal, circuit):
-    """Per input: batch through ``update`` ((M, N) time-major in, the layout change and fresh
-    outputs included), the compiled loop alone (cylinder-major, outputs already in memory),
-    and streaming in 10 ms chunks. Medians of 3 (streaming: one pass of 10 s)."""
+    """Per input: batch through ``update`` ((M, N) time-major in: the change to the kernel's layout
+    and fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
+    by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
+    memory), and streaming in 10 ms chunks through ``update``. Medians of 3 (streaming: one pass
+    of 10 s)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}
+
+    def median_rate(call):
+        walls = []
+        for _ in range(3):
+            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+            t0 = time.perf_counter()
+            call(est)
+            walls.append(time.perf_counter() - t0)
+        return n * m / statistics.median(walls)
+
     for label, make in (("synthetic", lambda: synthetic_face(n, m)), ("simulated", lambda: simulated_face(circuit, n, m))):
         cmd, p_in, p_out = make()
-        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-        est.update(t[:10], cmd[:10], p_in[:10], p_out[:10])  # compile
-        walls = []
-        for _ in range(3):
-            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-            t0 = time.perf_counter()
-            est.update(t, cmd, p_in, p_out)
-            walls.append(time.perf_counter() - t0)
-        batch = n * m / statistics.median(walls)
+        StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n).update(t[:10], cmd[:10], p_in[:10], p_out[:10])
+        batch = median_rate(lambda est: est.update(t, cmd, p_in, p_out))
         rows = [np.ascontiguousarray(a.T) for a in (cmd, p_in, p_out)]
+        by_cylinder = median_rate(lambda est: est.update_by_cylinder(t, *rows))
         outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
-        walls = []
-        for _ in range(3):
-            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-            t0 = time.perf_counter()
-            EK.run(t, *rows, est.prm, est.state, *outs)
-            walls.append(time.perf_counter() - t0)
-        loop = n * m / statistics.median(walls)
+        loop = median_rate(lambda est: EK.run(t, *rows, est.prm, est.state, *outs))
         del rows, outs
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
         chunk = 20  # 10 ms at 2 kHz
@@ -128,10 +128,11 @@ def speed(cal, circuit):
         for k in range(0, m, chunk):
             est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
         share = (time.perf_counter() - t0) / (m * 5e-4)
-        print(f"{label} face: batch {batch:.3g} samples/s, compiled loop alone {loop:.3g} samples/s "
-              f"({n} cylinders x {m} samples, one core, median of 3); streaming at 2 kHz in 10 ms chunks "
-              f"{100 * share:.1f} % of one core")
-        figures[label] = {"batch_samples_per_s": batch, "loop_samples_per_s": loop, "streaming_core_share": share}
+        print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
+              f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
+              f"{loop:.3g} samples/s; streaming at 2 kHz in 10 ms chunks {100 * share:.1f} % of one core")
+        figures[label] = {"batch_samples_per_s": batch, "batch_by_cylinder_samples_per_s": by_cylinder,
+                          "loop_samples_per_s": loop, "streaming_core_share": share}
     return figures
 
 

@@ -68,6 +68,24 @@ def test_many_cylinders_at_once(dn20, calibration):
         np.testing.assert_array_equal(o["x"][:, j], single["x"])
 
 
+def test_one_row_per_cylinder_gives_the_same_estimate(dn20, calibration):
+    """``update_by_cylinder`` takes (N, M) arrays (a log grouped by cylinder) and gives what
+    ``update`` gives for the same samples as (M, N), transposed; a wrong shape is a clear error."""
+    runs = Plant(dn20, n=2, supply_pressure=[12e6, 25e6], seed=5).run(SCHEDULE[:4])
+    m = min(len(r) for r in runs)
+    rows = [np.stack([r.valve_cmd[:m] for r in runs])] + [np.stack([r.measured[k][:m] for r in runs])
+                                                         for k in ("p_in", "p_out")]
+    by_time = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", n=2).update(
+        runs[0].time[:m], *(a.T for a in rows))
+    est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", n=2)
+    by_cylinder = est.update_by_cylinder(runs[0].time[:m], *rows)
+    for key in ("x", "sigma", "flow", "load", "flags"):
+        assert by_cylinder[key].shape == (2, m)
+        np.testing.assert_array_equal(by_cylinder[key], by_time[key].T)
+    with pytest.raises(HydraposError, match=r"p_in: expected shape \(2, 10\)"):
+        est.update_by_cylinder(runs[0].time[m:m + 10], rows[0][:, :10], rows[1][:, :9], rows[2][:, :10])
+
+
 def _model(direction):
     a2, a1 = 0.025447, 0.014137
     areas = (a2, a1) if direction == "extend" else (a1, a2)

@@ -2,7 +2,8 @@
 
 ``StrokeEstimator.update(time, valve_cmd, p_in, p_out)`` takes a chunk of samples (shape
 (M,) for one cylinder or (M, N) for N), carries its state to the next chunk, and returns the
-estimate at every sample; :meth:`StrokeEstimator.run_log` does a whole log in one chunk.
+estimate at every sample; :meth:`StrokeEstimator.update_by_cylinder` does the same for arrays
+(N, M), one row per cylinder, the fast way through whole logs.
 
 What it does at each sample (``estimation/kernel.py``):
 
@@ -200,36 +201,47 @@ class StrokeEstimator:
         return cls(ext, ret, stroke, settings=settings, **kw)
 
     def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
-        """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N).
+        """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N): one
+        row per sample with every cylinder's reading, as a stream comes.
 
         Returns ``x`` [m], ``sigma`` [m], ``flow`` [m³/s], ``load`` [N] (the observer's estimate,
         + pushes the rod in) and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
         Non-increasing time is an error naming the sample.
         """
-        time = np.asarray(time, dtype=float)
-        one = np.ndim(p_in) == 1
         m = len(time)
 
-        def cylinder_major(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
+        def by_cylinder(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
             return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(m, -1).T)
 
-        cmd, pin, pout = cylinder_major(valve_cmd), cylinder_major(p_in), cylinder_major(p_out)
+        out = self._run(time, by_cylinder(valve_cmd), by_cylinder(p_in), by_cylinder(p_out))
+        one = np.ndim(p_in) == 1
+        return {k: v[0] if one else v.T for k, v in out.items()}
+
+    def update_by_cylinder(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
+        """As :meth:`update`, for arrays (N, M): one row per cylinder, as a face's log grouped by
+        cylinder comes. The kernel's own layout, so nothing is rearranged: the fast way through
+        whole logs. Returns (N, M) arrays."""
+        arrays = [np.ascontiguousarray(a, dtype=float) for a in (valve_cmd, p_in, p_out)]
+        for name, a in zip(("valve_cmd", "p_in", "p_out"), arrays):
+            if a.shape != (self.n, len(time)):
+                raise HydraposError(f"{name}: expected shape ({self.n}, {len(time)}) (cylinders, samples), got "
+                                    f"{a.shape}")
+        return self._run(time, *arrays)
+
+    def _run(self, time, cmd, pin, pout) -> dict[str, np.ndarray]:
+        time = np.ascontiguousarray(time, dtype=float)
         if pin.shape[0] != self.n or cmd.shape[0] != self.n or pout.shape[0] != self.n:
             raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[0]}")
         out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow", "load")}
-        flags = np.empty(pin.shape, dtype=np.uint8)
+        out["flags"] = np.empty(pin.shape, dtype=np.uint8)
         before = self.state[0, EK.T_LAST]
         bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
-                     flags)
+                     out["flags"])
         if bad >= 0:
             prev = time[bad - 1] if bad > 0 else before
             raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not "
                                 f"follow {prev:g} s; time must strictly increase")
-        self.samples_seen += m
-        out["flags"] = flags
-        out = {k: v.T for k, v in out.items()}  # back to (M, N)
-        if one:
-            out = {k: v[:, 0] for k, v in out.items()}
+        self.samples_seen += len(time)
         return out
 
     @property

@@ -210,17 +210,19 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                     if have_hold > 0.0:
                         d = p_hold - p_filt
                         d_slow += gain_d[i] * (d - d_slow)
-                        if t_move > min_time and d_slow > d_peak:
-                            d_peak = d_slow
-                        below = t_move > 2.0 * min_time and d < frac * d_peak
+                        if t_move > min_time:
+                            d_peak = max(d_peak, d_slow)
+                        below = (t_move > 2.0 * min_time) & (d < frac * d_peak)
                         # the load observer learns where the move is steady: no command pending,
                         # past the opening's ringing, the drop near its level (so not reaching a
                         # stop). The level is read after the ringing (the stop detector's peak may
                         # come from it)
-                        if t_move > load_t0 and d_slow > d_level:
-                            d_level = d_slow
-                        steady = (raw == c and t_move > load_t0 and d >= load_frac * d_level
-                                  and d_slow >= load_frac * d_level)
+                        steady = False
+                        if observe:
+                            if t_move > load_t0:
+                                d_level = max(d_level, d_slow)
+                            steady = ((raw == c) & (t_move > load_t0) & (d >= load_frac * d_level)
+                                      & (d_slow >= load_frac * d_level))
                         if observe and not steady and st[ACC_N] > st[OK_N]:
                             # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                             # (the drop falls only after the pressures surge): take it back
@@ -297,14 +299,11 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                     # a bias in the flow model accumulates: the uncertainty grows with |dx|,
                     # at the model's own rate, or at 100 % through a dropout
                     sig += (sig_rel if good else 1.0) * dx
-                    if x > stroke:
-                        x = stroke
-                    elif x < 0.0:
-                        x = 0.0
+                    x = min(max(x, 0.0), stroke)
             if not good:
                 flag |= BAD_SAMPLE
             x_out[j, i] = x
-            sig_out[j, i] = sig if sig < stroke else stroke
+            sig_out[j, i] = min(sig, stroke)
             q_out[j, i] = q
             load_out[j, i] = load
             flags_out[j, i] = flag

@@ -33,7 +33,7 @@ import numpy as np
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
-from hydrapos.control.compare import TRAINING, self_calibration_logs
+from hydrapos.control.compare import delay_logs, self_calibration_logs
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.estimation import kernel as EK
 from hydrapos.experiments import accuracy
@@ -43,16 +43,15 @@ from hydrapos.sim.plant import Plant
 
 
 def calibrate(circuit):
-    """Operating points from sensor logs at 5, 12, 20, 31 MPa, delays from two sensor logs at
-    10 and 28 MPa (the identification schedule the demo and `compare` use: two partial moves and
-    two full strokes); and self-calibration from the same bench logs without the sensor and the
+    """Operating points from sensor logs at 5, 12, 20, 31 MPa, delays from three sensor logs of
+    the working cycle (two partial moves and two full strokes): at 10 and 28 MPa without a load
+    and at 18 MPa under 15 kN (``compare.delay_logs``, as in the demo); and self-calibration from the same bench logs without the sensor and the
     working cycle twice at 10 and 28 MPa without it (closures between stops)."""
     runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
     pts = points_from_logs([r.as_log() for _, _, _, r in runs], circuit, "DN20")
     cal = calibrate_points(pts, circuit).calibration
-    logs = [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}")
-            for p, seed in ((10e6, 9), (28e6, 8))]
-    tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20")
+    logs, loads = delay_logs(circuit)
+    tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20", loads=loads)
     field = [r.as_log(displacement=False) for _, _, _, r in runs] + self_calibration_logs(circuit)
     selfcal = self_calibrate(field, circuit, "DN20")[0]
     return cal, tuned, selfcal
@@ -121,7 +120,7 @@ def speed(cal, circuit):
         by_cylinder = median_rate(lambda est: est.update_by_cylinder(t, *rows))
         outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
         loop = median_rate(lambda est: EK.run(t, *rows, est.prm, est.state, *outs))
-        del rows, outs
+        rows = outs = None  # free 1.4 GB before the next face
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
         chunk = 20  # 10 ms at 2 kHz
         t0 = time.perf_counter()

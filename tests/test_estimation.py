@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hydrapos.calibration.model import FlowModel
+from hydrapos.calibration.model import CalibrationError, FlowModel
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.errors import HydraposError
 from hydrapos.estimation import FLAGS, StrokeEstimator
@@ -204,6 +204,80 @@ def test_delays_from_logs_at_two_pressures_drift_with_pressure(dn20, calibration
         assert back.delays[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
     est = StrokeEstimator.from_calibration(back, 0.9, pipe="DN20")
     assert est.settings.delay_slope_on == pytest.approx(tuned.delays["delay_slope_on"])
+
+
+def test_the_stop_delay_changes_with_the_assumed_load_by_hand():
+    """delay_off + delay_load_off * load: with 2 ms/kN and a 10 kN load the flow of a 1 s move
+    ends 20 ms later. Q = k sqrt(A2 p_in - F - L) = 5e-6 sqrt(508940 - 10000 - 10000) = 3.4962e-3
+    m3/s, 0.137392 m/s: the stroke after the move is 0.137392 * (1 + 0.040 + 0.020 - 0.0005) m
+    (the first sample has no time step)."""
+    from hydrapos.estimation.estimator import EstimatorSettings
+
+    settings = EstimatorSettings(delay_on=0.0, delay_off=0.040, delay_load_off=2e-6)
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, load0=10e3, settings=settings)
+    t = np.arange(0, 4000) * 0.0005
+    cmd = np.where(t < 1.0, 1.0, 0.0)
+    o = est.update(t, cmd, np.full(4000, 20e6), np.zeros(4000))
+    assert o["load"][0] == 10e3 and o["flow"][100] == pytest.approx(3.4962e-3, rel=1e-4)
+    assert o["x"][-1] == pytest.approx(0.137392 * (1.0 + 0.060 - 0.0005), rel=1e-4)
+
+
+def test_stop_delays_identified_at_two_loads_follow_the_load(dn20, calibration):
+    """Sensor logs of the working cycle at 18 MPa with no load and with 15 kN: the stop delays
+    become lines in the load, a load pushing the rod in shortening the extension's run-on and
+    lengthening the retraction's (the physical run-on measured from the sensor moves the same
+    way: ``identify_run_on``). On runs under 20 kN that no identification saw (the benchmark's
+    partial moves, holds and reversals), the estimator told the load does better with the lines
+    than with the no-load delays: measured 10.0 / 12.3 / 13.4 mm against 15.5 / 18.7 / 20.5 mm
+    at 12 / 25 / 31 MPa (the lines, through 0 and 15 kN, overstate the change at 20 kN)."""
+    from hydrapos.experiments.accuracy import MOVES
+    from dataclasses import replace
+
+    from hydrapos.calibration.delays import identify_delays, identify_run_on
+
+    logs = [Plant(dn20, supply_pressure=18e6, seed=seed).run([replace(s, external_force=load) for s in SCHEDULE])[0]
+            .as_log(f"load{load:g}") for seed, load in ((9, 0.0), (10, 15e3))]
+    with_load, _ = identify_delays(logs, calibration, 0.9, "DN20", loads=[0.0, 15e3])
+    without, _ = identify_delays(logs[:1], calibration, 0.9, "DN20")
+    d = with_load.delays
+    run_on = [identify_run_on([log]) for log in logs]
+    for key, direction in (("delay_load_off", 1), ("delay_load_off_retract", -1)):
+        physical = (run_on[1][direction] - run_on[0][direction]) / 15e3
+        assert np.sign(d[key]) == np.sign(physical) == direction * -1 and 0.3 < d[key] / physical < 3, key
+    r = Plant(dn20, supply_pressure=25e6, seed=45).run([replace(s, external_force=20e3) for s in MOVES])[0]
+    errors = []
+    for cal in (with_load, without):
+        o = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", load0=20e3).update(
+            r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+        errors.append(np.abs(o["x"] - r.true["x"]).max())
+    assert errors[0] < 0.8 * errors[1]
+    with pytest.raises(CalibrationError, match="one load per log"):
+        identify_delays(logs, calibration, 0.9, "DN20", loads=[0.0])
+
+
+def test_calibrate_delays_with_loads_command(dn20, calibration, tmp_path, capsys):
+    """``--load-kn`` once per log: the stop delays' lines in the load are printed and saved
+    (ms/kN in the TOML, read back to s/N); given the wrong number of times, one line, non-zero."""
+    from dataclasses import replace
+
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.cli import main
+
+    calibration.save(tmp_path / "cal.toml")
+    paths = []
+    for seed, load in ((9, 0.0), (10, 15e3)):
+        r = Plant(dn20, supply_pressure=18e6, seed=seed).run([replace(s, external_force=load) for s in SCHEDULE])[0]
+        paths.append(str(r.to_parquet(tmp_path / f"load{seed}.parquet")))
+    args = ["calibrate", "delays", *paths, "--calibration", str(tmp_path / "cal.toml"), "--pipe", "DN20",
+            "-o", str(tmp_path / "cal2.toml")]
+    assert main(args + ["--load-kn", "0", "--load-kn", "15"]) == 0
+    out, _ = capsys.readouterr()
+    assert "change with the load (ms/kN): extend -" in out
+    back = Calibration.load(tmp_path / "cal2.toml")
+    assert back.delays["delay_load_off"] < 0 < back.delays["delay_load_off_retract"] < 1e-5  # s/N
+    assert main(args + ["--load-kn", "0"]) != 0
+    _, err = capsys.readouterr()
+    assert err.strip().count("\n") == 0 and "once per log" in err
 
 
 def test_load_observer_finds_an_unknown_load(dn20, calibration):

@@ -316,16 +316,23 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="Write the calibration with the identified delays (may be the same file).")
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
+@click.option("--load-kn", "loads_kn", type=float, multiple=True,
+              help="Each log's load [kN], + pushing the rod in (a bench's applied load), once per log in "
+                   "order; default 0. Logs at loads 5 kN apart make the stop delays lines in the load.")
 @circuit_options
-def calibrate_delays(logs, cal_file, output, pipe, preset, params_file):
+def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file):
     """Identify the valve's response (the delays from a command to the flow starting and
     ending) from LOGS that have a displacement sensor (x_mm)."""
     from hydrapos.calibration.delays import identify_delays
     from hydrapos.calibration.model import Calibration
     from hydrapos.io import read_log
 
+    if loads_kn and len(loads_kn) != len(logs):
+        raise click.UsageError(f"--load-kn given {len(loads_kn)} time(s) for {len(logs)} log(s): give it once per log")
     circuit = pick_circuit(preset, params_file)
-    cal, rms = identify_delays([read_log(p) for p in logs], Calibration.load(cal_file), circuit.cylinder.stroke, pipe)
+    loads = [v * 1e3 for v in loads_kn] if loads_kn else None
+    cal, rms = identify_delays([read_log(p) for p in logs], Calibration.load(cal_file), circuit.cylinder.stroke, pipe,
+                               loads=loads)
     cal.save(output)
     d = {k: v * 1e3 for k, v in cal.delays.items()}
     at = f" at {cal.delays['delay_pressure'] / 1e6:.1f} MPa" if "delay_pressure" in cal.delays else ""
@@ -335,6 +342,9 @@ def calibrate_delays(logs, cal_file, output, pipe, preset, params_file):
     if "delay_pressure" in cal.delays:
         slopes = ", ".join(f"{k[12:]} {v * 1e9:+.2f}" for k, v in cal.delays.items() if k.startswith("delay_slope_"))
         click.echo(f"  change with supply pressure (ms/MPa): {slopes}")
+    if "delay_load_off" in cal.delays:
+        click.echo(f"  stop delays' change with the load (ms/kN): extend {cal.delays['delay_load_off'] * 1e6:+.2f}, "
+                   f"retract {cal.delays['delay_load_off_retract'] * 1e6:+.2f}")
 
 
 @cli.command()

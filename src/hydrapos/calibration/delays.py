@@ -23,14 +23,14 @@ from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
 
 
-def _move_errors(logs: list[Log], ext, ret, stroke, on, off) -> dict[int, list[float]]:
+def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0) -> dict[int, list[float]]:
     """Per direction (+1, −1): the stroke error [m] at every sample of its moves, from each
     move's command to the next move, relative to the error the move started with."""
     out: dict[int, list[float]] = {1: [], -1: []}
     settings = EstimatorSettings(delay_on=on, delay_off=off)
     for log in logs:
         x = log.channels["x"]
-        est = StrokeEstimator(ext, ret, stroke, x0=float(np.nan_to_num(x[0])), settings=settings)
+        est = StrokeEstimator(ext, ret, stroke, x0=float(np.nan_to_num(x[0])), load0=load, settings=settings)
         o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
         err = o["x"] - x
         cmd = log.valve_cmd
@@ -53,31 +53,48 @@ def _hold_pressure(log: Log) -> float:
 
 
 def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None = None,
-                    max_delay: float = 0.3) -> tuple[Calibration, float]:
+                    max_delay: float = 0.3, loads=None) -> tuple[Calibration, float]:
     """The calibration with each direction's delays fitted to the moves of the logs, and the
     RMS stroke error [m] they leave over those moves.
 
-    Logs at supply pressures more than 5 MPa apart are fitted one pressure at a time, and
-    each delay becomes a straight line in the supply pressure (``delay_slope_*``)."""
+    ``loads`` [N] is each log's load (+ pushes the rod in; a bench's applied load), 0 if not
+    given; the estimator is run with it. Logs at supply pressures more than 5 MPa apart, or at
+    loads more than 5 kN apart, are fitted one log at a time: each delay becomes a straight
+    line in the supply pressure (``delay_slope_*``), each stop delay one in the load too
+    (``delay_load_off*``), by least squares over the logs."""
+    loads = np.zeros(len(logs)) if loads is None else np.asarray(loads, dtype=float)
+    if loads.shape != (len(logs),):
+        raise CalibrationError(f"{len(logs)} log(s) but {loads.size} load(s): give one load per log")
     pressures = np.array([_hold_pressure(log) for log in logs])
-    if np.all(np.isfinite(pressures)) and np.ptp(pressures) > 5e6:
-        fits = [_identify(logs[i:i + 1], calibration, stroke, pipe, max_delay) for i in range(len(logs))]
-        delays: dict[str, float] = {}
-        p_ref = float(np.mean(pressures))
-        for name in fits[0][0]:
-            values = np.array([f[0][name] for f in fits])
-            slope, intercept = np.polyfit(pressures - p_ref, values, 1)
-            delays[name] = float(intercept)
-            delays[name.replace("delay_", "delay_slope_")] = float(slope)
+    by_pressure = bool(np.all(np.isfinite(pressures)) and np.ptp(pressures) > 5e6)
+    by_load = bool(np.ptp(loads) > 5e3)
+    if not (by_pressure or by_load):
+        found, rms = _identify(logs, calibration, stroke, pipe, max_delay, float(np.mean(loads)))
+        return replace(calibration, delays=found), rms
+    fits = [_identify([log], calibration, stroke, pipe, max_delay, load) for log, load in zip(logs, loads)]
+    p_ref = float(np.mean(pressures)) if by_pressure else 0.0
+    delays: dict[str, float] = {}
+    for name in fits[0][0]:
+        columns = {name: np.ones(len(logs))}
+        if by_pressure:
+            columns[name.replace("delay_", "delay_slope_")] = pressures - p_ref
+        if by_load and "off" in name:  # the run-on changes with the load; the start does not the same way
+            columns[name.replace("delay_", "delay_load_")] = loads  # at every pressure (EstimatorSettings)
+        design = np.column_stack(list(columns.values()))
+        if np.linalg.matrix_rank(design) < design.shape[1]:
+            raise CalibrationError(f"{len(logs)} log(s) cannot tell how {name} changes with "
+                                   f"{' and '.join(k for k, v in (('pressure', by_pressure), ('load', by_load)) if v)}: "
+                                   "more logs are needed, with pressures and loads that vary apart")
+        coef = np.linalg.lstsq(design, np.array([f[0][name] for f in fits]), rcond=None)[0]
+        delays.update({key: float(c) for key, c in zip(columns, coef)})
+    if by_pressure:
         delays["delay_pressure"] = p_ref
-        return replace(calibration, delays=delays), float(max(f[1] for f in fits))
-    found, rms = _identify(logs, calibration, stroke, pipe, max_delay)
-    return replace(calibration, delays=found), rms
+    return replace(calibration, delays=delays), float(max(f[1] for f in fits))
 
 
 def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None,
-              max_delay: float) -> tuple[dict[str, float], float]:
-    """Constant delays per direction for a set of logs."""
+              max_delay: float, load: float = 0.0) -> tuple[dict[str, float], float]:
+    """Constant delays per direction for a set of logs at one load [N]."""
     for log in logs:
         if "x" not in log.channels:
             raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
@@ -87,7 +104,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
         table = {}
         for on in grid_on:
             for off in grid_off:
-                errs = _move_errors(logs, ext, ret, stroke, on, off)
+                errs = _move_errors(logs, ext, ret, stroke, on, off, load)
                 table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
         return table
 

@@ -109,6 +109,8 @@ class Calibration:
         for name, value in self.delays.items():
             if name.startswith("delay_slope"):
                 meta[f"{name}_ms_per_mpa"] = value * 1e3 * 1e6
+            elif name.startswith("delay_load"):
+                meta[f"{name}_ms_per_kn"] = value * 1e3 * 1e3
             elif name == "delay_pressure":
                 meta["delay_pressure_mpa"] = value / 1e6
             else:
@@ -150,6 +152,9 @@ class Calibration:
             slope = n.replace("delay_", "delay_slope_")
             if f"{slope}_ms_per_mpa" in meta:
                 delays[slope] = float(meta[f"{slope}_ms_per_mpa"]) / 1e9
+        for n in ("delay_load_off", "delay_load_off_retract"):
+            if f"{n}_ms_per_kn" in meta:
+                delays[n] = float(meta[f"{n}_ms_per_kn"]) / 1e6
         if "delay_pressure_mpa" in meta:
             delays["delay_pressure"] = float(meta["delay_pressure_mpa"]) * 1e6
         from hydrapos.calibration.supply import SupplyModel

@@ -48,12 +48,26 @@ TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 
 
+TRAINING_LOAD = 15e3  # N: the loaded identification log's load (none of the grid's loads)
+
+
 def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
     """Logs without a displacement sensor of the working cycle twice (partial moves in both
     directions between full strokes) at each (pressure [Pa], seed), by default 10 and 28 MPa (the
     pressures and seeds of the delays' identification logs): self-calibration's field data."""
     return [Plant(circuit, supply_pressure=p, seed=seed).run(TRAINING + TRAINING)[0]
             .as_log(f"cycle-{p / 1e6:g}MPa", displacement=False) for p, seed in pressures]
+
+
+def delay_logs(circuit: Circuit) -> tuple[list, list[float]]:
+    """Logs with a displacement sensor of the working cycle at 10 and 28 MPa without a load and
+    at 18 MPa under ``TRAINING_LOAD``, and their loads [N]: what the valve's delays, their drift
+    with the supply pressure and the stop delays' change with the load are identified from."""
+    cases = ((10e6, 9, 0.0), (28e6, 8, 0.0), (18e6, 10, TRAINING_LOAD))
+    logs = [Plant(circuit, supply_pressure=p, seed=seed).run([dataclasses.replace(s, external_force=load)
+                                                              for s in TRAINING])[0].as_log(f"train-{p / 1e6:g}MPa")
+            for p, seed, load in cases]
+    return logs, [load for *_, load in cases]
 
 
 @dataclass(frozen=True)
@@ -102,7 +116,6 @@ class Tuning:
     self_calibration: Calibration  # from the same logs without their displacement channel
 
 
-TRAINING_LOAD = 15e3  # N: the second identification log's load (none of the grid's loads)
 
 
 def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:

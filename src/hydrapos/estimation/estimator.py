@@ -63,7 +63,15 @@ class EstimatorSettings:
       extension). Identify them from data (``calibration.delays``): the hoses and, retracting,
       the check valve's pilot add to the valve's own times; ``delay_slope_*`` [s/Pa] let each
       drift linearly with the supply pressure (the hold level before the move) around
-      ``delay_pressure``, as identified from logs at several pressures;
+      ``delay_pressure``, as identified from logs at several pressures; ``delay_load_off``,
+      ``delay_load_off_retract`` [s/N] let the stop delays change linearly with the load the
+      estimator assumes (the observer's estimate, or ``load0``), as identified from logs at
+      several loads: on the presets a load pushing the rod in stops an extension sooner and
+      carries a retraction on (at 10 MPa, 0 -> 15 -> 30 kN: extending 124 -> 98 -> 82 ms,
+      retracting 55 -> 86 -> 99 ms: concave, so a line through 0 and 15 kN overstates the change
+      at 30 kN by about a quarter). The start delays change by 0-25 ms, not the same way at
+      every pressure (a line in the load made the test runs worse): they stay as they are.
+      Loads pulling the rod out were not identified;
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
@@ -106,6 +114,8 @@ class EstimatorSettings:
     delay_slope_on_retract: float = 0.0
     delay_slope_off_retract: float = 0.0
     delay_pressure: float = 20e6  # Pa: ... around this hold pressure
+    delay_load_off: float = 0.0  # s/N: the stop delays' change with the estimated load
+    delay_load_off_retract: float = 0.0
     supply_a: float = 0.0  # the supply relation d = a·Q + b·Q·|Q| (calibration.supply); 0, 0: no observer
     supply_b: float = 0.0
     observe_load: bool = False
@@ -131,7 +141,8 @@ SETTING_COLUMNS = {
     EK.SUP_B: "supply_b", EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
     EK.LOAD_FRAC: "load_fraction", EK.LOAD_MIN_TIME: "load_min_time", EK.LOAD_SIGMA: "load_sigma",
     EK.SUP_ERR: "supply_error", EK.SUP_DROP_ERR: "supply_drop_error", EK.TAU_HOLD: "tau_hold",
-    EK.HOLD_SETTLE: "hold_settle",
+    EK.HOLD_SETTLE: "hold_settle", EK.LOAD_OFF_E: "delay_load_off",
+    EK.LOAD_OFF_R: "delay_load_off_retract",
 }
 
 
@@ -148,10 +159,13 @@ class StrokeEstimator:
         Number of cylinders (when single models are given).
     x0, sigma0 : float or array
         Initial position [m] and its uncertainty [m].
+    load0 : float or array
+        The load [N] (+ pushes the rod in) assumed from the start: without the load observer
+        the load throughout, with it the mean of its prior.
     settings : EstimatorSettings
     """
 
-    def __init__(self, extend, retract, stroke, *, n: int = 1, x0=0.0, sigma0=0.0,
+    def __init__(self, extend, retract, stroke, *, n: int = 1, x0=0.0, sigma0=0.0, load0=0.0,
                  settings: EstimatorSettings | None = None):
         ext = [extend] * n if isinstance(extend, FlowModel) else list(extend)
         ret = [retract] * n if isinstance(retract, FlowModel) else list(retract)
@@ -174,6 +188,7 @@ class StrokeEstimator:
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
+        self.state[:, EK.LOAD] = self.state[:, EK.LOAD_PRIOR] = np.broadcast_to(load0, (self.n,))
         self.samples_seen = 0
 
     @classmethod

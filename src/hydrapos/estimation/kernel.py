@@ -17,8 +17,9 @@ from numba import njit
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
- TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR) = range(41)
-N_PARAM = 41
+ TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
+ LOAD_OFF_R) = range(43)
+N_PARAM = 43
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
@@ -118,6 +119,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
         s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
         p_ref = pr[DELAY_P_REF]
+        g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
         sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
         hold_settle, load_frac, load_t0 = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
         load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
@@ -145,13 +147,14 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 t_change = t
             c_new = c
             if raw != c:
-                # the delays drift with the supply pressure (the hold level before the move): at a
-                # higher pressure a closing valve throttles the flow later
+                # the delays drift with the supply pressure (the hold level before the move), the
+                # stop delays with the load (the estimated one) too: one pushing the rod in stops
+                # an extension sooner and carries a retraction on
                 dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
                 on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
-                off_e = max(off_e0 + s_off_e * dp_ref, 0.0)
+                off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load, 0.0)
                 on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
-                off_r = max(off_r0 + s_off_r * dp_ref, 0.0)
+                off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load, 0.0)
                 if c == 0.0:
                     if t - t_change >= (on_e if raw > 0.0 else on_r):
                         c_new = raw
@@ -166,10 +169,13 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
             if c_new != c:  # a new effective command: a new move (or a hold)
                 if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
                     flag |= NO_HOLD_REFERENCE
+                if observe and c != 0.0:  # the flow ended with a run-on that changes with the load
+                    s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
                 if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
                     post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
                                            st[BIAS2])
                     st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
+                    x += s_move * (post - load)
                     load = post
                     for col in range(ACC_N, BIAS2 + 1):
                         st[col] = 0.0

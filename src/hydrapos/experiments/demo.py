@@ -23,12 +23,11 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points, format_table, write_report
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
-from hydrapos.control.compare import TRAINING, compare, self_calibration_logs
+from hydrapos.control.compare import compare, delay_logs, self_calibration_logs
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
 from hydrapos.report.html import Report
-from hydrapos.sim.plant import Plant
 
 PRESETS = ("paper-dn20", "paper-dn10")
 LOAD = 20e3  # N: the unknown load of half the evaluation runs
@@ -89,9 +88,8 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
     t = time.perf_counter()
     pipe = main.pipe_label
-    train = [Plant(main, supply_pressure=p, seed=s).run(TRAINING)[0].as_log(f"train-{p / 1e6:g}MPa")
-             for p, s in ((10e6, 9), (28e6, 8))]
-    tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe)[0]
+    train, loads = delay_logs(main)
+    tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe, loads=loads)[0]
     field = [r.as_log(f"{main.name}-{p:g}MPa", displacement=False) for n, p, _, r in sweep if n == main.name]
     field += self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
     alone = self_calibrate(field, main, pipe)[0]

@@ -141,10 +141,12 @@ def main(argv=None):
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
     cal, tuned, selfcal = calibrate(circuit)
-    d = {k: round(v * 1e3, 2) if not k.startswith("delay_slope") else round(v * 1e9, 2)
-         for k, v in tuned.delays.items() if k != "delay_pressure"}
-    print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from two sensor logs at 10 and "
-          f"28 MPa: {d} (ms; slopes ms/MPa)")
+    def scale(key):  # s/Pa -> ms/MPa, s/N -> ms/kN, s -> ms
+        return 1e9 if key.startswith("delay_slope") else 1e6 if key.startswith("delay_load") else 1e3
+
+    d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k != "delay_pressure"}
+    print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from three sensor logs (10 and 28 "
+          f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
     speeds = speed(cal, circuit)
     print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
     acc = measure_accuracy(circuit, cal, tuned, selfcal)

@@ -5,12 +5,15 @@
 Prints:
 
 - speed, on a synthetic face (noise, no supply drop) and on a simulated one (windows of simulated
-  runs): batch samples per second on one core through ``update`` and for the compiled loop
-  alone, and streaming 1500 cylinders at 2 kHz in 10 ms chunks as the share of one core;
+  runs): batch samples per second on one core through ``update`` ((M, N) in), through
+  ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
+  floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
+  10 ms chunks as the share of one core;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals): the stroke error's worst
   case and 95th percentile over every sample, for operating points with the valve delays
-  identified from two sensor logs (10 and 28 MPa) and without them, for self-calibration
+  identified from three sensor logs (10 and 28 MPa, 18 MPa under 15 kN: the stop delays
+  follow the estimated load) and without them, for self-calibration
   alone, each with and without the load observer, and for the paper's plain model (Eq. 15/27
   through the origin, F = 0, k from the structure of Eqs. 11, 14, 24, 26).
 
@@ -29,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
@@ -93,6 +97,22 @@ def simulated_face(circuit, n, m):
     return cmd, p_in, p_out
 
 
+@njit(cache=True)
+def _memory_floor(cmd, p_in, p_out, x, sigma, flow, load, flags):
+    """What any estimator must do per sample at least: read 3 arrays, write 5 (the machine's
+    memory floor for the kernel's traffic; these machines are shared, so it is measured in the
+    same run and the loop is quoted against it)."""
+    n, m = cmd.shape
+    for j in range(n):
+        for i in range(m):
+            v = cmd[j, i] + p_in[j, i] + p_out[j, i]
+            x[j, i] = v
+            sigma[j, i] = v
+            flow[j, i] = v
+            load[j, i] = v
+            flags[j, i] = 1
+
+
 def speed(cal, circuit):
     """Per input: batch through ``update`` ((M, N) time-major in: the change to the kernel's layout
     and fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
@@ -120,6 +140,8 @@ def speed(cal, circuit):
         by_cylinder = median_rate(lambda est: est.update_by_cylinder(t, *rows))
         outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
         loop = median_rate(lambda est: EK.run(t, *rows, est.prm, est.state, *outs))
+        _memory_floor(*(a[:1, :10] for a in rows), *(a[:1, :10] for a in outs))  # compile
+        floor = median_rate(lambda est: _memory_floor(*rows, *outs))
         rows = outs = None  # free 1.4 GB before the next face
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
         chunk = 20  # 10 ms at 2 kHz
@@ -129,9 +151,11 @@ def speed(cal, circuit):
         share = (time.perf_counter() - t0) / (m * 5e-4)
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
-              f"{loop:.3g} samples/s; streaming at 2 kHz in 10 ms chunks {100 * share:.1f} % of one core")
+              f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
+              f"in 10 ms chunks {100 * share:.1f} % of one core")
         figures[label] = {"batch_samples_per_s": batch, "batch_by_cylinder_samples_per_s": by_cylinder,
-                          "loop_samples_per_s": loop, "streaming_core_share": share}
+                          "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
+                          "streaming_core_share": share}
     return figures
 
 

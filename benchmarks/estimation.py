@@ -13,9 +13,10 @@ Prints:
   beyond the calibration's, partial strokes, holds and reversals): the stroke error's worst
   case and 95th percentile over every sample, for operating points with the valve delays
   identified from three sensor logs (10 and 28 MPa, 18 MPa under 15 kN: the stop delays
-  follow the estimated load) and without them, for self-calibration
-  alone, each with and without the load observer, and for the paper's plain model (Eq. 15/27
-  through the origin, F = 0, k from the structure of Eqs. 11, 14, 24, 26).
+  follow the estimated load) and without them, for self-calibration alone and for
+  self-calibrated k and F with the sensor logs' delays, each with and without the load
+  observer, and for the paper's plain model (Eq. 15/27 through the origin, F = 0, k from the
+  structure of Eqs. 11, 14, 24, 26).
 
 Targets (issue 4): >= 5e7 samples/s in batch; streaming 1500 cylinders at 2 kHz in <= 5 % of
 one core; stroke error <= 9 mm at 10-31.5 MPa and <= 18 mm at 5-10 MPa after
@@ -49,8 +50,10 @@ from hydrapos.sim.plant import Plant
 def calibrate(circuit):
     """Operating points from sensor logs at 5, 12, 20, 31 MPa, delays from three sensor logs of
     the working cycle (two partial moves and two full strokes): at 10 and 28 MPa without a load
-    and at 18 MPa under 15 kN (``compare.delay_logs``, as in the demo); and self-calibration from the same bench logs without the sensor and the
-    working cycle twice at 10 and 28 MPa without it (closures between stops)."""
+    and at 18 MPa under 15 kN (``compare.delay_logs``, as in the demo); and self-calibration
+    from the same bench logs without the sensor and the working cycle twice at 10 and 28 MPa
+    without it (closures between stops), alone and with the delays of the sensor logs kept (a
+    face where a few cylinders have a sensor: only k and F from this cylinder's closures)."""
     runs = bench_sweep_runs(presets=("paper-dn20",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
     pts = points_from_logs([r.as_log() for _, _, _, r in runs], circuit, "DN20")
     cal = calibrate_points(pts, circuit).calibration
@@ -58,11 +61,13 @@ def calibrate(circuit):
     tuned, _ = identify_delays(logs, cal, circuit.cylinder.stroke, "DN20", loads=loads)
     field = [r.as_log(displacement=False) for _, _, _, r in runs] + self_calibration_logs(circuit)
     selfcal = self_calibrate(field, circuit, "DN20")[0]
-    return cal, tuned, selfcal
+    sister = self_calibrate(field, circuit, "DN20", delays=tuned.delays)[0]
+    return cal, tuned, selfcal, sister
 
 
-def measure_accuracy(circuit, cal, tuned, selfcal):
-    cals = {"points + identified delays": tuned, "points, default delays": cal, "self-calibration alone": selfcal}
+def measure_accuracy(circuit, cal, tuned, selfcal, sister):
+    cals = {"points + identified delays": tuned, "points, default delays": cal, "self-calibration alone": selfcal,
+            "self-calibrated k, F + sensor cylinder's delays": sister}
     makers = accuracy.estimators(circuit, cals, "DN20")
     out = {}
     for loads, label in (((0.0,), "no load"), ((20e3,), "unknown 20 kN load")):
@@ -164,7 +169,7 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
-    cal, tuned, selfcal = calibrate(circuit)
+    cal, tuned, selfcal, sister = calibrate(circuit)
     def scale(key):  # s/Pa -> ms/MPa, s/N -> ms/kN, s -> ms
         return 1e9 if key.startswith("delay_slope") else 1e6 if key.startswith("delay_load") else 1e3
 
@@ -173,7 +178,7 @@ def main(argv=None):
           f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
     speeds = speed(cal, circuit)
     print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
-    acc = measure_accuracy(circuit, cal, tuned, selfcal)
+    acc = measure_accuracy(circuit, cal, tuned, selfcal, sister)
     figures = {"speed": speeds, "accuracy": acc, "delays_ms": d}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))

@@ -83,3 +83,25 @@ def test_self_calibration_alone_estimates_unseen_partial_moves(dn20, logs_and_ru
         worst[closures] = float(np.abs(o["x"] - r.true["x"]).max())
     assert worst[True] < bound_mm * 1e-3
     assert worst[True] < 0.6 * worst[False]
+
+
+def test_delays_of_a_sensor_cylinder_are_kept_and_only_k_and_f_refitted(dn20, logs_and_runs):
+    """A face's workflow, where a few cylinders carry a displacement sensor: the valve delays
+    identified on one of them (same valve and hoses, here two sensor logs at 10 and 28 MPa)
+    are kept, and this cylinder's k and F come from its own closures. On unseen runs at 12 /
+    20 / 27 MPa the worst error measured 4.7 / 6.0 / 8.0 mm against 10.5 / 12.9 / 14.5 mm with
+    the closures' own delays (53 / 64 ms delay_on where the sensor finds 84 / 100: the closures
+    do not pin delay_on down)."""
+    from hydrapos.calibration.delays import identify_delays
+
+    logs, _ = logs_and_runs
+    own, _ = self_calibrate(logs, dn20, "DN20")
+    sensor = [Plant(dn20, supply_pressure=p, seed=s).run(TRAINING)[0].as_log("sensor") for p, s in ((10e6, 19), (28e6, 18))]
+    delays = identify_delays(sensor, own, dn20.cylinder.stroke, "DN20")[0].delays
+    kept, _ = self_calibrate(logs, dn20, "DN20", delays=delays)
+    assert kept.delays == delays and "delays kept" in kept.source
+    assert kept.model("DN20", "extend").k != own.model("DN20", "extend").k  # refitted with the kept delays
+    r = Plant(dn20, supply_pressure=20e6, seed=77).run(UNSEEN)[0]
+    worst = [float(np.abs(StrokeEstimator.from_calibration(cal, dn20.cylinder.stroke, pipe="DN20").update(
+        r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])["x"] - r.true["x"]).max()) for cal in (own, kept)]
+    assert worst[1] < 9e-3 and worst[1] < 0.7 * worst[0]

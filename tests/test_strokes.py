@@ -88,6 +88,24 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
 
     est = pd.read_csv(tmp_path / "est.csv")
     assert "load_est_kn" in est and abs(est["load_est_kn"].iloc[-1]) < 10.0  # these runs had no load
+    # --delays-from keeps another calibration's valve delays (a sensor cylinder's) and refits k, F
+    from dataclasses import replace
+
+    from hydrapos.calibration.model import Calibration
+
+    delays = {"delay_on": 0.08, "delay_off": 0.11, "delay_on_retract": 0.1, "delay_off_retract": 0.05}
+    replace(Calibration.load(tmp_path / "self.toml"), delays=delays).save(tmp_path / "sensor.toml")
+    replace(Calibration.load(tmp_path / "self.toml"), delays={}).save(tmp_path / "none.toml")
+    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "--delays-from", str(tmp_path / "sensor.toml"),
+                 "-o", str(tmp_path / "kept.toml")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    kept = Calibration.load(tmp_path / "kept.toml")
+    assert kept.delays == pytest.approx(delays) and "delays kept" in kept.source
+    for args in (["--self", "--delays-from", str(tmp_path / "none.toml")], ["--delays-from", str(tmp_path / "sensor.toml")]):
+        code = main(["calibrate", "logs", *paths, "--pipe", "DN20", *args])
+        _, err = capsys.readouterr()
+        assert code != 0 and err.strip().count("\n") == 0 and ("no valve delays" in err or "goes with --self" in err)
 
 
 def test_observe_load_needs_a_supply_relation(tmp_path, capsys, dn20, runs):

@@ -263,9 +263,12 @@ def calibrate_drops(file, as_json):
 @click.option("--pipe", required=True, help="The pipe layout the logs were taken on (e.g. DN20).")
 @click.option("--self", "self_cal", is_flag=True,
               help="Self-calibrate from full strokes (stop to stop), without a displacement sensor.")
+@click.option("--delays-from", "delays_from", type=click.Path(dir_okay=False, path_type=Path),
+              help="With --self: keep the valve delays of this calibration (TOML; identified on a cylinder with "
+                   "a displacement sensor and the same valve and hoses) and refit only k and F.")
 @circuit_options
 @click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (not with --self).")
-def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
+def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_file, as_json):
     """Calibrate from bench or field LOGS: with a displacement sensor, from the steady part
     of each stroke (Eq. 31); with --self, from full strokes, whose volume is known."""
     from hydrapos.calibration.points import calibrate_points, format_table
@@ -273,12 +276,19 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
     from hydrapos.io import read_log
 
     circuit = pick_circuit(preset, params_file)
+    if delays_from and not self_cal:
+        raise click.UsageError("--delays-from goes with --self")
     data = [read_log(p) for p in logs]
     if self_cal:
         from hydrapos.calibration.closure import describe_closures, fit_closures
-        from hydrapos.calibration.model import CalibrationError
+        from hydrapos.calibration.model import Calibration, CalibrationError
 
-        cal, strokes = self_calibrate(data, circuit, pipe, closures=False)
+        delays = None
+        if delays_from:
+            delays = Calibration.load(delays_from).delays
+            if not delays:
+                raise CalibrationError(f"{delays_from}: no valve delays in it (hydrapos calibrate delays makes them)")
+        cal, strokes = self_calibrate(data, circuit, pipe, closures=False, delays=delays)
         for st in strokes:
             click.echo(f"  full {st.direction:8s} stroke in {st.log}: {len(st.dt) / data[0].sample_rate:.2f} s of flow")
         for m in cal.models.values():
@@ -287,7 +297,7 @@ def calibrate_logs(logs, output, pipe, self_cal, preset, params_file, as_json):
                        f"F = {m.force / 1e3:.2f}{sig} kN")
         source = " full strokes:"  # what the supply relation was fitted on
         try:
-            cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe)
+            cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe, keep_delays=delays is not None)
             click.echo(describe_closures(closure_fit, pipe))
             source = " moves (their steady parts):"
         except CalibrationError as e:

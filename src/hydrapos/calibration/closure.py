@@ -165,11 +165,14 @@ def find_closures(logs: list[Log], calibration: Calibration, stroke: float, pipe
 
 
 def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
-                 pipe: str | None = None) -> tuple[Calibration, ClosureFit]:
+                 pipe: str | None = None, keep_delays: bool = False) -> tuple[Calibration, ClosureFit]:
     """The calibration with k, F, delay_on (and delay_off where there are partial moves) per
     direction refitted on the closures of ``logs``; no displacement sensor needed. Starts from
     ``calibration`` (the full strokes' fit of :func:`strokes.self_calibrate`), whose stop
-    detection finds the closures."""
+    detection finds the closures. ``keep_delays``: the calibration's delays (with their drift
+    with pressure and load) are kept and only k and F fitted — delays identified on a cylinder
+    with a displacement sensor and the same valve and hoses, which the closures alone cannot
+    pin down (delay_on, module docstring)."""
     closures = find_closures(logs, calibration, stroke, pipe)
     if not closures:
         raise CalibrationError("no stretch from one detected stop to the next in the logs: closures need "
@@ -203,7 +206,17 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     # delay_on stays as given (the closures fix only their sum: a valley along delay_on + L)
     unmeasured = any(m.final and not np.isfinite(m.lag) for c in closures for m in c.moves)
     partial = ["extend" in with_partial, "retract" in with_partial]
-    free = np.array([True] * 4 + [not unmeasured] * 2 + partial + [unmeasured])
+    free = np.array([True] * 4 + [not unmeasured and not keep_delays] * 2
+                    + [f and not keep_delays for f in partial] + [unmeasured])
+    # kept delays drift with the hold pressure before each move as the estimator's do
+    shifts = {}
+    for c in closures:
+        for m in c.moves:
+            log = logs[m.log]
+            suffix = "" if m.direction > 0 else "_retract"
+            hold = _hold_level(log, int(np.searchsorted(log.time, m.start)))
+            dp = hold - delays.get("delay_pressure", base.delay_pressure) if keep_delays and np.isfinite(hold) else 0.0
+            shifts[m] = (delays.get(f"delay_slope_on{suffix}", 0.0) * dp, delays.get(f"delay_slope_off{suffix}", 0.0) * dp)
     theta0 = np.clip(theta0, lower, upper)
 
     def unpack(theta):
@@ -227,8 +240,8 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
             for m in c.moves:
                 d = _direction(m)
                 t, cum = logs[m.log].time, cums[m.log][d]
-                a = m.start + p["on"][d]
-                b = m.end - (m.lag if np.isfinite(m.lag) else lag) if m.final else m.end + p["off"][d]
+                a = m.start + p["on"][d] + shifts[m][0]
+                b = m.end - (m.lag if np.isfinite(m.lag) else lag) if m.final else m.end + p["off"][d] + shifts[m][1]
                 if b > a:
                     travel += m.direction * p["k"][d] * (np.interp(b, t, cum) - np.interp(a, t, cum)) / models[d].area_in
             r.append(travel - c.travel)
@@ -247,9 +260,11 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         n = sum(1 for c in closures for mv in c.moves if _direction(mv) == d)
         new_models[(m.pipe, d)] = replace(m, form="orifice", exponent=0.5, k=p["k"][d], force=p["F"][d],
                                           k_sigma=p["k"][d] * sigma[j], force_sigma=1e3 * sigma[2 + j], n_points=n)
-    new_delays = {"delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
-                  "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
-    source = (calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"
+    new_delays = dict(delays) if keep_delays else {
+        "delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
+        "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
+    source = ((calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"
+              + (", delays kept" if keep_delays else ""))
     cal = replace(calibration, models=new_models, delays=new_delays, source=source)
     cal = replace(cal, supply=_supply(logs, closures, cal, pipe, lag) or calibration.supply)
     measured = {d: float(np.median(lags)) if (lags := [m.lag for c in closures for m in c.moves

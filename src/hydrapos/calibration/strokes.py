@@ -184,14 +184,16 @@ def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: floa
 
 
 def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibration | None = None,
-                   closures: bool = True) -> tuple[Calibration, list[FullStroke]]:
+                   closures: bool = True, delays: dict[str, float] | None = None) -> tuple[Calibration, list[FullStroke]]:
     """Flow models from the full strokes of logs, without a displacement sensor.
 
     With one stroke in a direction F is taken from ``prior`` (or the circuit's Coulomb
     friction); with several, F is fitted too. Then, with ``closures`` (where the logs have
     them), k, F and the valve's delays are refitted on every stretch from one detected stop
     to the next (:mod:`calibration.closure`): the full strokes' own flow window runs long,
-    the closures' is the estimator's.
+    the closures' is the estimator's. ``delays`` (a :attr:`Calibration.delays`, from a
+    cylinder with a displacement sensor and the same valve and hoses): kept, and only k and
+    F refitted on the closures.
     """
     strokes = [s for log in logs for s in full_strokes(log)]
     cyl = circuit.cylinder
@@ -208,12 +210,12 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
                                               force_sigma=float(np.nan_to_num(f_sig)), n_points=len(own))
     volumes = [cyl.stroke * models[(pipe, s.direction)].area_in for s in strokes]
     supply = fit_supply_strokes(strokes, volumes) if len(strokes) >= 2 else None
-    cal = Calibration(models, source="self-calibration from full strokes", supply=supply)
+    cal = Calibration(models, source="self-calibration from full strokes", delays=dict(delays or {}), supply=supply)
     if closures:
         from hydrapos.calibration.closure import fit_closures
 
         try:
-            cal = fit_closures(logs, cal, cyl.stroke, pipe)[0]
+            cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=delays is not None)[0]
         except CalibrationError:
             pass  # no closure with both directions: the full strokes' fit stands
     return cal, strokes

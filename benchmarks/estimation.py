@@ -67,7 +67,7 @@ def calibrate(circuit):
 
 def measure_accuracy(circuit, cal, tuned, selfcal, sister):
     cals = {"points + identified delays": tuned, "points, default delays": cal, "self-calibration alone": selfcal,
-            "self-calibrated k, F + sensor cylinder's delays": sister}
+            "self-calibrated, sensor delays": sister}
     makers = accuracy.estimators(circuit, cals, "DN20")
     out = {}
     for loads, label in (((0.0,), "no load"), ((20e3,), "unknown 20 kN load")):

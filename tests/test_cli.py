@@ -84,6 +84,7 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     assert {r["estimator"] for r in result["estimation"]} >= {"self-calibration alone", "paper's plain model"}
     assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "pressure-based",
                                                                 "pressure + load observer", "self-calibrated + load observer",
+                                                                "self-calibrated, sensor delays + observer",
                                                                 "sensor-feedback"}
     text = format_summary(result)
     assert "stroke estimation" in text and "position control" in text

@@ -137,7 +137,8 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary
     assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "pressure + load observer",
-                                                 "self-calibrated + load observer", "sensor-feedback"}
+                                                 "self-calibrated + load observer", "self-calibrated, sensor delays + observer",
+                                                 "sensor-feedback"}
     for s in summary:
         assert set(s) == {"strategy", "supply_mpa", "n_runs", "mean_error_mm", "p95_error_mm", "max_error_mm",
                           "mean_time_s"}

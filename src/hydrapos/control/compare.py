@@ -10,6 +10,9 @@ same log), and one more at 15 kN (how the run-on changes with the load, for the 
 with the load observer). The self-calibrated controller sees no displacement sensor at all:
 its flow models, delays (its run-on is the stop delay) and supply relation come from the same
 bench logs without the sensor and the working cycle twice at 18 MPa (closures between stops).
+The last of them, "self-calibrated, sensor delays + observer", is a face where a few cylinders
+carry a sensor: k and F from this cylinder's closures, the valve's delays and its run-on under
+load from the sensor logs (the same valve and hoses).
 No load of the grid is a load of calibration.
 
 ``quick`` (what the demo and the tests run) is the preset's circuit, two moves and loads 0 and
@@ -43,7 +46,7 @@ from hydrapos.sim.plant import Plant, Step
 
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
 STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer",
-              "sensor-feedback")
+              "self-calibrated, sensor delays + observer", "sensor-feedback")
 TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 
@@ -114,6 +117,7 @@ class Tuning:
     run_on: dict[int, float]  # sensor feedback: identified run-on per direction [s]
     run_on_per_load: tuple[float, float]  # the run-on's change with the load, extend / retract [s/N]
     self_calibration: Calibration  # from the same logs without their displacement channel
+    with_sensor_delays: Calibration  # the same, keeping the sensor log's delays (a face's sister cylinder)
 
 
 
@@ -122,7 +126,8 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     """Bench logs with a displacement sensor at four pressures (flow models and the supply
     relation), then one sensor log at 18 MPa (the valve's delays and the run-on) and one more
     under a 15 kN load (how the run-on changes with the load). And a self-calibration with no
-    sensor: the same bench logs without it and the working cycle twice at 18 MPa (closures)."""
+    sensor: the same bench logs without it and the working cycle twice at 18 MPa (closures),
+    alone and keeping the sensor log's delays."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
 
     runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE)[0]
@@ -139,7 +144,8 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
                      for d in (1, -1))
     # no sensor at all: the bench logs and the working cycle twice at 18 MPa, without x
     field = [r.as_log(displacement=False) for r in runs] + self_calibration_logs(circuit, ((18e6, 9),))
-    return Tuning(cal, speeds, run_on, per_load, self_calibrate(field, circuit, pipe)[0])
+    return Tuning(cal, speeds, run_on, per_load, self_calibrate(field, circuit, pipe)[0],
+                  self_calibrate(field, circuit, pipe, delays=cal.delays)[0])
 
 
 def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int):
@@ -153,6 +159,10 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
                              run_on_per_load=tuning.run_on_per_load)
     if strategy == "self-calibrated + load observer":  # the delays and run-on from the closures
         return PressureBased(tuning.self_calibration, stroke, pipe=pipe, n=n, observe_load=True)
+    if strategy == "self-calibrated, sensor delays + observer":  # k, F from the closures; the valve's
+        # response and its run-on under load from a cylinder with a sensor, the same valve and hoses
+        return PressureBased(tuning.with_sensor_delays, stroke, pipe=pipe, n=n, observe_load=True,
+                             run_on_per_load=tuning.run_on_per_load)
     if strategy == "sensor-feedback":
         return SensorFeedback(stroke, tuning.run_on.get(1, 0.05), run_on_retract=tuning.run_on.get(-1), n=n)
     raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")

@@ -159,10 +159,10 @@ def format_summary(result: dict) -> str:
     lines.append(accuracy.format_errors(result["estimation"]))
     lines.append("")
     lines.append("position control, final error (closed loop):")
-    lines.append(f"  {'strategy':32s} {'band':12s} {'runs':>4s} {'p95':>8s} {'worst':>8s} {'target':>7s}")
+    lines.append(f"  {'strategy':41s} {'band':12s} {'runs':>4s} {'p95':>8s} {'worst':>8s} {'target':>7s}")
     for b in result["control_bands"]:
         ok = "met" if b["p95_error_mm"] <= b["target_p95_mm"] else "NOT met"
-        lines.append(f"  {b['strategy']:32s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
+        lines.append(f"  {b['strategy']:41s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
                      f"{b['max_error_mm']:8.1f} {b['target_p95_mm']:7.0f}  {ok}")
     t = result["timings_s"]
     lines.append("")

@@ -208,14 +208,12 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     partial = ["extend" in with_partial, "retract" in with_partial]
     free = np.array([True] * 4 + [not unmeasured and not keep_delays] * 2
                     + [f and not keep_delays for f in partial] + [unmeasured])
-    # kept delays drift with the hold pressure before each move as the estimator's do
-    shifts = {}
-    for c in closures:
-        for m in c.moves:
-            log = logs[m.log]
-            suffix = "" if m.direction > 0 else "_retract"
+    shifts = {m: (0.0, 0.0) for c in closures for m in c.moves}
+    if keep_delays:  # they drift with the hold pressure before each move, as the estimator's do
+        for m in shifts:
+            log, suffix = logs[m.log], "" if m.direction > 0 else "_retract"
             hold = _hold_level(log, int(np.searchsorted(log.time, m.start)))
-            dp = hold - delays.get("delay_pressure", base.delay_pressure) if keep_delays and np.isfinite(hold) else 0.0
+            dp = hold - delays.get("delay_pressure", base.delay_pressure) if np.isfinite(hold) else 0.0
             shifts[m] = (delays.get(f"delay_slope_on{suffix}", 0.0) * dp, delays.get(f"delay_slope_off{suffix}", 0.0) * dp)
     theta0 = np.clip(theta0, lower, upper)
 

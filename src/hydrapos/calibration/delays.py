@@ -78,8 +78,8 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
         columns = {name: np.ones(len(logs))}
         if by_pressure:
             columns[name.replace("delay_", "delay_slope_")] = pressures - p_ref
-        if by_load and "off" in name:  # the run-on changes with the load; the start does not the same way
-            columns[name.replace("delay_", "delay_load_")] = loads  # at every pressure (EstimatorSettings)
+        if by_load and "off" in name:  # the run-on changes with the load (the start not consistently:
+            columns[name.replace("delay_", "delay_load_")] = loads  # EstimatorSettings)
         design = np.column_stack(list(columns.values()))
         if np.linalg.matrix_rank(design) < design.shape[1]:
             raise CalibrationError(f"{len(logs)} log(s) cannot tell how {name} changes with "

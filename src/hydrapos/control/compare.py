@@ -10,8 +10,8 @@ same log), and one more at 15 kN (how the run-on changes with the load, for the 
 with the load observer). The self-calibrated controller sees no displacement sensor at all:
 its flow models, delays (its run-on is the stop delay) and supply relation come from the same
 bench logs without the sensor and the working cycle twice at 18 MPa (closures between stops).
-The last of them, "self-calibrated, sensor delays + observer", is a face where a few cylinders
-carry a sensor: k and F from this cylinder's closures, the valve's delays and its run-on under
+The strategy "self-calibrated, sensor delays + observer" is a face where a few cylinders carry
+a sensor: k and F from this cylinder's closures, the valve's delays and its run-on under
 load from the sensor logs (the same valve and hoses).
 No load of the grid is a load of calibration.
 
@@ -49,8 +49,6 @@ STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-
               "self-calibrated, sensor delays + observer", "sensor-feedback")
 TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
-
-
 TRAINING_LOAD = 15e3  # N: the loaded identification log's load (none of the grid's loads)
 
 
@@ -118,8 +116,6 @@ class Tuning:
     run_on_per_load: tuple[float, float]  # the run-on's change with the load, extend / retract [s/N]
     self_calibration: Calibration  # from the same logs without their displacement channel
     with_sensor_delays: Calibration  # the same, keeping the sensor log's delays (a face's sister cylinder)
-
-
 
 
 def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:

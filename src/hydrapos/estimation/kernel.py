@@ -175,7 +175,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                     post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
                                            st[BIAS2])
                     st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
-                    x += s_move * (post - load)
+                    if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
+                        x = min(max(x + s_move * (post - load), 0.0), stroke)
                     load = post
                     for col in range(ACC_N, BIAS2 + 1):
                         st[col] = 0.0

@@ -7,8 +7,9 @@
 3. The Table-8-style flow error table (Eq. 32) with the leave-one-out error beside it.
 4. Stroke-estimation accuracy on runs the calibration never saw (other seeds and pressures,
    partial strokes, holds, reversals, an unknown 20 kN load), against the paper's plain model;
-   self-calibration alone there adds the working cycle at 10 and 28 MPa without a sensor (its
-   partial moves close on the stops).
+   the delays from sensor logs of the working cycle at 10 and 28 MPa and at 18 MPa under 15 kN
+   (``compare.delay_logs``); self-calibration alone adds the working cycle at 10 and 28 MPa
+   without a sensor (its partial moves close on the stops).
 5. The control comparison (the quick grid, or the full one).
 6. A self-contained HTML report and a summary for the terminal.
 """

@@ -122,8 +122,8 @@ def speed(cal, circuit):
     """Per input: batch through ``update`` ((M, N) time-major in: the change to the kernel's layout
     and fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
-    memory), and streaming in 10 ms chunks through ``update``. Medians of 3 (streaming: one pass
-    of 10 s)."""
+    memory) beside the memory floor of its traffic, and streaming in 10 ms chunks through
+    ``update``. Medians of 3 (streaming: one pass of 10 s)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}
@@ -145,9 +145,9 @@ def speed(cal, circuit):
         by_cylinder = median_rate(lambda est: est.update_by_cylinder(t, *rows))
         outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
         loop = median_rate(lambda est: EK.run(t, *rows, est.prm, est.state, *outs))
-        _memory_floor(*(a[:1, :10] for a in rows), *(a[:1, :10] for a in outs))  # compile
+        _memory_floor(*(np.ascontiguousarray(a[:1, :10]) for a in rows + outs))  # compile (C layout, as timed)
         floor = median_rate(lambda est: _memory_floor(*rows, *outs))
-        rows = outs = None  # free 1.4 GB before the next face
+        rows = outs = None  # free their 1.7 GB before the next face
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
         chunk = 20  # 10 ms at 2 kHz
         t0 = time.perf_counter()
@@ -170,6 +170,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
     cal, tuned, selfcal, sister = calibrate(circuit)
+
     def scale(key):  # s/Pa -> ms/MPa, s/N -> ms/kN, s -> ms
         return 1e9 if key.startswith("delay_slope") else 1e6 if key.startswith("delay_load") else 1e3
 

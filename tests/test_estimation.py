@@ -305,6 +305,62 @@ def test_load_observer_finds_an_unknown_load(dn20, calibration):
     assert errors[True] < 0.4 * errors[False]
 
 
+@pytest.fixture(scope="module")
+def calibration_dn10(dn10):
+    runs = bench_sweep_runs(presets=("paper-dn10",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))
+    return calibrate_points(points_from_logs([r.as_log() for *_, r in runs], dn10, "DN10"), dn10).calibration
+
+
+def test_load_observer_learns_from_a_small_supply_drop(dn10, calibration_dn10):
+    """DN10 retracting at 5 MPa under an unknown 20 kN: the supply line's drop is only ~35 kPa
+    and the 0.1 MPa sensor noise leaves ~7-11 kPa on its filtered values, so the drop dips below
+    60 % of its level now and then. The observer must learn through those dips (it once took
+    back all it had learnt at every dip and ended each move at its prior, 0 kN): three runs,
+    each within 10 kN of the load (its own standard error is 8-10 kN here), and each stroke
+    error below 60 % of the model's that assumes no load (about 49 mm after 280 mm)."""
+    from dataclasses import replace
+
+    from hydrapos.estimation import EstimatorSettings
+
+    load, n = 20e3, 3
+    sched = [replace(s, external_force=load) for s in (Step(0, 2.0), Step(-1, 15.0), Step(0, 1.0))]
+    runs = Plant(dn10, n=n, supply_pressure=5e6, x0=0.8, seed=80).run(sched)
+    p_in, p_out = (np.stack([r.measured[k] for r in runs]) for k in ("p_in", "p_out"))
+    cmd = np.stack([r.valve_cmd for r in runs])
+    true_x = np.stack([r.true["x"] for r in runs])
+    errors = {}
+    for observe in (False, True):
+        est = StrokeEstimator.from_calibration(calibration_dn10, 0.9, pipe="DN10", n=n, x0=0.8,
+                                               settings=EstimatorSettings(observe_load=observe))
+        o = est.update_by_cylinder(runs[0].time, cmd, p_in, p_out)
+        errors[observe] = np.abs(o["x"] - true_x).max(axis=1)
+        if observe:
+            assert np.all(np.abs(o["load"][:, -1] - load) < 10e3), o["load"][:, -1]
+    assert np.all(errors[True] < 0.6 * errors[False]), (errors[True], errors[False])
+
+
+def test_the_hold_levels_standard_error_by_hand():
+    """At rest the supply pressure's level is the mean of its samples, a plain one for the first
+    1/g = (tau_hold + dt)/dt = 1001 samples, then a running one of gain g. Its standard error
+    is shared by every drop of the next move, so the observer counts it: for white noise of
+    sigma = 0.1 MPa, sigma/sqrt(N) after N = 600 samples (4082 Pa), and sigma*sqrt(g/(2 - g)) =
+    0.1 MPa/sqrt(2001) = 2236 Pa for the running mean (the sample variance of 600 is good to
+    ~6 %, so 10 % tolerance)."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    settings = EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True)
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, settings=settings)
+    rng = np.random.default_rng(5)
+    m = 20000
+    t = 1.0 + np.arange(m) * 0.0005  # later than hold_settle after the (never changed) command
+    p = 20e6 + 0.1e6 * rng.standard_normal(m)
+    est.update(t[:600], np.zeros(600), p[:600], np.zeros(600))
+    assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(0.1e6 / np.sqrt(600), rel=0.1)
+    est.update(t[600:], np.zeros(m - 600), p[600:], np.zeros(m - 600))
+    assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(0.1e6 / np.sqrt(2001), rel=0.1)
+
+
 def test_supply_relation_inverts_exactly():
     from hypothesis import given, strategies as st
 

@@ -23,8 +23,9 @@ N_PARAM = 43
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
- ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P) = range(35)
-N_STATE = 35
+ ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P, D_LVL,
+ T_UNSTEADY, HOLD_VAR, HOLD_SE2) = range(39)
+N_STATE = 39
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -35,6 +36,7 @@ SNAPSHOT = 0.1  # s: the load observer keeps what it learnt only this long after
 T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independent (2 x 70 ms)
 MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its scatter is known)
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
+TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
 
 
 @njit(cache=True, inline="always")
@@ -50,6 +52,15 @@ def _posterior(prior, var, n, s, ss, dt, bias2):
     r = scatter + bias2
     k = var / (var + r)
     return prior + k * (m - prior), var * r / (var + r)
+
+
+@njit(cache=True, inline="always")
+def _take_back(st, dt):
+    """The load observer forgets what it learnt since its last kept snapshot (0.1-0.2 s ago:
+    it may have seen a stop coming) and returns the load from what it kept."""
+    st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
+    st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
+    return _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
 
 
 @njit(cache=True, inline="always")
@@ -100,7 +111,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         t_prev = time[i]
         have = True
     # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
-    gain_f, gain_d, gain_h = np.empty(m), np.empty(m), np.empty(m)
+    gain_f, gain_d, gain_h, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for i in range(m):
+        gain_l[i] = steps[i] / (TAU_LEVEL + steps[i])
     taus = np.full(3, -1.0)
     for j in range(n):
         pr = prm[j]
@@ -131,7 +144,7 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
         if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
             st[LOAD_VAR] = load_sig * load_sig
-        s_move, d_level = st[S_MOVE], st[D_LEVEL]
+        s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
         pw_inv, pw_p = st[POW_INV], st[POW_P]
         for i in range(m):
             t = time[i]
@@ -184,6 +197,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 t_move = 0.0
                 s_move = 0.0
                 d_level = 0.0
+                d_lvl = 0.0
+                t_unsteady = 0.0
                 t_snap = 0.0
                 d_slow = 0.0
                 d_peak = 0.0
@@ -198,9 +213,14 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                 # reference of the stop detector and of the supply relation
                 if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
                     n_hold += 1.0  # a plain mean of the first samples, then a running one
-                    w = gain_h[i] if n_hold * gain_h[i] >= 1.0 else 1.0 / n_hold
-                    p_hold += w * (pi - p_hold)
+                    running = n_hold * gain_h[i] >= 1.0
+                    w = gain_h[i] if running else 1.0 / n_hold
+                    delta = pi - p_hold
+                    p_hold += w * delta
                     have_hold = 1.0
+                    if observe:  # the samples' variance, and the hold level's own: a bias of every drop
+                        st[HOLD_VAR] = (1.0 - w) * (st[HOLD_VAR] + w * delta * delta)
+                        st[HOLD_SE2] = st[HOLD_VAR] * (w / (2.0 - w) if running else 1.0 / n_hold)
             elif at_stop > 0.0:
                 flag |= AT_A_STOP
             else:
@@ -222,25 +242,28 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                         below = (t_move > 2.0 * min_time) & (d < frac * d_peak)
                         # the load observer learns where the move is steady: no command pending,
                         # past the opening's ringing, the drop near its level (so not reaching a
-                        # stop). The level is read after the ringing (the stop detector's peak may
-                        # come from it)
-                        steady = False
+                        # stop). The level is the peak of a slow filter of the drop after the
+                        # ringing (the peak of a noisy one sits 3-4 sigma above it: on a small
+                        # drop, above the drop itself). A sample below the level is left out;
+                        # what was learnt is taken back only once the drop stays below for
+                        # stop_hold (not at the noise's brief dips on a small drop)
+                        steady = keep = False
                         if observe:
+                            d_lvl += gain_l[i] * (d - d_lvl)
                             if t_move > load_t0:
-                                d_level = max(d_level, d_slow)
-                            steady = ((raw == c) & (t_move > load_t0) & (d >= load_frac * d_level)
-                                      & (d_slow >= load_frac * d_level))
+                                d_level = max(d_level, d_lvl)
+                            keep = (raw == c) & (t_move > load_t0) & (d >= load_frac * d_level) & (
+                                d_slow >= load_frac * d_level)
+                            t_unsteady = 0.0 if keep else t_unsteady + dt
+                            steady = (raw == c) & (t_move > load_t0) & (t_unsteady < stop_hold)
                         if observe and not steady and st[ACC_N] > st[OK_N]:
                             # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                             # (the drop falls only after the pressures surge): take it back
-                            st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
-                            st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
+                            new = _take_back(st, dt)
                             t_snap = 0.0
-                            new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
-                                                dt, st[BIAS2])
                             x += s_move * (new - load)
                             load = new
-                        if observe and q > 0.0 and steady:
+                        if observe and q > 0.0 and keep:
                             t_snap += dt
                             if t_snap >= SNAPSHOT:  # keep with a lag of one to two snapshots
                                 st[OK_N], st[OK_S], st[OK_SS] = st[SNAP_N], st[SNAP_S], st[SNAP_SS]
@@ -265,7 +288,8 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             st[ACC_S] += implied
                             st[ACC_SS] += implied * implied
                             # relative error of the relation, and its absolute error at small drops
-                            rel = sup_err * sup_err + (drop_err / max(d_slow, drop_err)) ** 2
+                            # with the hold level's standard error (the same for the whole move)
+                            rel = sup_err * sup_err + (drop_err * drop_err + st[HOLD_SE2]) / max(d_slow, drop_err) ** 2
                             b = math.sqrt(rel) * drive / n_exp
                             st[BIAS2] = b * b
                             new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
@@ -288,6 +312,9 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                                 at_stop = 1.0
                                 flag |= STOP_DETECTED
                                 q = 0.0
+                                if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
+                                    load = _take_back(st, dt)
+                                    t_snap = 0.0
                             else:  # far from the stop: a stall, or a false alarm; say so, keep going
                                 flag |= STALLED
                                 t_below = 0.0
@@ -318,6 +345,6 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
         st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
         st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
         st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
-        st[S_MOVE], st[D_LEVEL] = s_move, d_level
+        st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
         st[POW_INV], st[POW_P] = pw_inv, pw_p
     return -1

@@ -81,7 +81,8 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     page = (tmp_path / "report" / "index.html").read_text()
     assert page.count("data:image/png;base64,") >= 5  # figures embedded ...
     assert "http://" not in page and "https://" not in page and "<script" not in page  # ... nothing fetched
-    assert {r["estimator"] for r in result["estimation"]} >= {"self-calibration alone", "paper's plain model"}
+    estimators = {r["estimator"] for r in result["estimation"]}
+    assert estimators >= {"self-calibration alone", "self-calibrated, sensor delays", "paper's plain model"}
     assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "pressure-based",
                                                                 "pressure + load observer", "self-calibrated + load observer",
                                                                 "self-calibrated, sensor delays + observer",

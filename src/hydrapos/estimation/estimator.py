@@ -77,14 +77,18 @@ class EstimatorSettings:
       errors with and without a load) a load observer runs. Where a move is steady
       (``load_min_time`` 0.5 s past its start, when the supply line's ringing after the
       opening has died down to ~1 % of the flow; no command pending; the filtered supply drop
-      above ``load_fraction`` 0.6 of its level, so not running into a stop) each sample gives
-      the load at which the cylinder model's flow equals the supply relation's. A move's
+      above ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the
+      peak of the drop filtered over 0.2 s) each sample gives the load at which the cylinder
+      model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
+      taken back when the drop stays below that fraction for ``stop_hold`` (not at every
+      brief dip of the noise on a small drop) or a stop is detected. A move's
       samples (once there are 0.2 s of them) update the load as a Kalman filter would: the
       prior (no load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within
       about ±30 kN; then the last move's estimate, its variance grown by ``load_step`` 5 kN
       per move) against the move's mean, whose variance is its scatter over independent
       samples plus the supply relation's own error as a load, err·drive/n, err² = rel² +
-      (abs/d)²: the fit's own error model where it has one (``SupplyModel.rel_sigma`` at least
+      (abs² + s_hold²)/d² with s_hold the standard error of the hold level (from the samples
+      at rest: every drop of the move shares it): the fit's own error model where it has one (``SupplyModel.rel_sigma`` at least
       0.3 %, ``drop_sigma`` at least 2 kPa), else ``supply_error`` 1 % and
       ``supply_drop_error`` 8 kPa (the hold level's and the fit's error at small drops). That
       error is small at 5 MPa and large at 30 MPa, where a load matters less to the flow. The

@@ -9,7 +9,8 @@
    partial strokes, holds, reversals, an unknown 20 kN load), against the paper's plain model;
    the delays from sensor logs of the working cycle at 10 and 28 MPa and at 18 MPa under 15 kN
    (``compare.delay_logs``); self-calibration alone adds the working cycle at 10 and 28 MPa
-   without a sensor (its partial moves close on the stops).
+   without a sensor (its partial moves close on the stops), and again keeping the sensor logs'
+   delays (a face's cylinder beside one with a sensor: only k and F are its own).
 5. The control comparison (the quick grid, or the full one).
 6. A self-contained HTML report and a summary for the terminal.
 """
@@ -94,7 +95,11 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     field = [r.as_log(f"{main.name}-{p:g}MPa", displacement=False) for n, p, _, r in sweep if n == main.name]
     field += self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
     alone = self_calibrate(field, main, pipe)[0]
-    cals = {"operating points + identified delays": tuned, "self-calibration alone": alone}
+    # a face's cylinder without a sensor beside one with: k and F from its own closures, the
+    # valve's delays from the sensor cylinder (the same valve and hoses)
+    sister = self_calibrate(field, main, pipe, delays=tuned.delays)[0]
+    cals = {"operating points + identified delays": tuned, "self-calibration alone": alone,
+            "self-calibrated, sensor delays": sister}
     runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
     acc_rows = accuracy.stroke_errors(runs, accuracy.estimators(main, cals, pipe))
     timings["estimation accuracy"] = time.perf_counter() - t

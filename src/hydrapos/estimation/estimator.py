@@ -88,9 +88,10 @@ class EstimatorSettings:
       per move) against the move's mean, whose variance is its scatter over independent
       samples plus the supply relation's own error as a load, err·drive/n, err² = rel² +
       (abs² + s_hold²)/d² with s_hold the standard error of the hold level (from the samples
-      at rest: every drop of the move shares it): the fit's own error model where it has one (``SupplyModel.rel_sigma`` at least
-      0.3 %, ``drop_sigma`` at least 2 kPa), else ``supply_error`` 1 % and
-      ``supply_drop_error`` 8 kPa (the hold level's and the fit's error at small drops). That
+      at rest: every drop of the move shares it); rel and abs the fit's own error model where
+      it has one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa),
+      else ``supply_error`` 1 % and ``supply_drop_error`` 8 kPa (the fit's error at small
+      drops). That
       error is small at 5 MPa and large at 30 MPa, where a load matters less to the flow. The
       part of the move already integrated is corrected to the new load (first order). Bounded
       by ``load_max`` 300 kN;

@@ -252,10 +252,10 @@ def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, fla
                             d_lvl += gain_l[i] * (d - d_lvl)
                             if t_move > load_t0:
                                 d_level = max(d_level, d_lvl)
-                            keep = (raw == c) & (t_move > load_t0) & (d >= load_frac * d_level) & (
-                                d_slow >= load_frac * d_level)
+                            ready = (raw == c) & (t_move > load_t0)
+                            keep = ready & (d >= load_frac * d_level) & (d_slow >= load_frac * d_level)
                             t_unsteady = 0.0 if keep else t_unsteady + dt
-                            steady = (raw == c) & (t_move > load_t0) & (t_unsteady < stop_hold)
+                            steady = ready & (t_unsteady < stop_hold)
                         if observe and not steady and st[ACC_N] > st[OK_N]:
                             # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                             # (the drop falls only after the pressures surge): take it back

@@ -305,6 +305,36 @@ def test_load_observer_finds_an_unknown_load(dn20, calibration):
     assert errors[True] < 0.4 * errors[False]
 
 
+def test_the_loop_without_the_observers_code_is_the_loop_with_it_switched_off(dn20, calibration):
+    """The kernel is compiled twice, with the observer's code and without it (faster); with
+    the observer off both must give the same estimate to the last bit, and a face where one
+    cylinder observes runs the others as the plain loop would."""
+    from dataclasses import replace
+
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    r = Plant(dn20, supply_pressure=12e6, seed=79).run([replace(s, external_force=20e3) for s in SCHEDULE])[0]
+    rows = [np.tile(a, (3, 1)) for a in (r.valve_cmd, r.measured["p_in"], r.measured["p_out"])]
+    est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", n=3,
+                                           settings=EstimatorSettings(observe_load=True))
+    results = {}
+    for name, kernel, observing in (("plain", EK._run_plain, ()), ("observed", EK._run_observed, ()),
+                                    ("mixed", EK._run_observed, (1,))):
+        prm = est.prm.copy()
+        prm[:, EK.OBSERVE] = 0.0
+        prm[list(observing), EK.OBSERVE] = 1.0
+        outs = [np.zeros(rows[0].shape) for _ in range(4)] + [np.zeros(rows[0].shape, np.uint8)]
+        assert kernel(r.time, *rows, prm, np.zeros_like(est.state), *outs) == -1
+        results[name] = outs
+    for a, b in zip(results["plain"], results["observed"]):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(results["plain"], results["mixed"]):
+        np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
+    assert results["mixed"][3][1, -1] > 10e3  # the observing cylinder found the 20 kN load
+    assert np.all(results["plain"][3] == 0.0)
+
+
 @pytest.fixture(scope="module")
 def calibration_dn10(dn10):
     runs = bench_sweep_runs(presets=("paper-dn10",), pressures_mpa=(5.0, 12.0, 20.0, 31.0))

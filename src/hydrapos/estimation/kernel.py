@@ -93,258 +93,279 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     return k * p, inv_d0, p0
 
 
-@njit(cache=True, error_model="numpy")
+def _make_run(observer):
+    """The loop, compiled with the load observer's code (``observer`` True; it runs for the
+    cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the
+    compiler, and the loop without the observer's code keeps more of its state in registers
+    (about 8 % faster, benchmarks/estimation.py's synthetic and simulated faces)."""
+
+    @njit(cache=True, error_model="numpy")
+    def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
+        n, m = cmd.shape
+        if n == 0 or m == 0:
+            return -1
+        t_prev = state[0, T_LAST]
+        have = state[0, HAVE_T] > 0.0
+        steps = np.empty(m)  # one time axis for all cylinders: check it and take its steps once
+        for i in range(m):
+            if have and not time[i] > t_prev:
+                return i
+            steps[i] = time[i] - t_prev if have else 0.0
+            t_prev = time[i]
+            have = True
+        # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
+        gain_f, gain_d, gain_h, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+        for i in range(m):
+            gain_l[i] = steps[i] / (TAU_LEVEL + steps[i])
+        taus = np.full(3, -1.0)
+        for j in range(n):
+            pr = prm[j]
+            if pr[TAU_F] != taus[0] or pr[TAU_D] != taus[1] or pr[TAU_HOLD] != taus[2]:
+                taus[0], taus[1], taus[2] = pr[TAU_F], pr[TAU_D], pr[TAU_HOLD]
+                for i in range(m):
+                    gain_f[i] = steps[i] / (taus[0] + steps[i])
+                    gain_d[i] = steps[i] / (taus[1] + steps[i])
+                    gain_h[i] = steps[i] / (taus[2] + steps[i])
+            k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
+            k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
+            stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
+            inv_ain_e, inv_ain_r = 1.0 / ain_e, 1.0 / ain_r
+            frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
+            min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
+            on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+            s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
+            p_ref = pr[DELAY_P_REF]
+            g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
+            sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
+            hold_settle, load_frac, load_t0 = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
+            load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
+            observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
+            st = state[j]
+            x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
+            d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
+            have_t, have_hold, t_below = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW]
+            cmd_raw, t_change = st[CMD_RAW], st[T_CHANGE]
+            load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
+            if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
+                st[LOAD_VAR] = load_sig * load_sig
+            s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
+            pw_inv, pw_p = st[POW_INV], st[POW_P]
+            for i in range(m):
+                t = time[i]
+                flag = 0
+                dt = steps[i]
+                t_last = t
+                have_t = 1.0
+                # the valve acts on a command after its response time (per direction); a reversal
+                # is a close then an open, both timed from the one command
+                raw = cmd[j, i]
+                if raw != cmd_raw:
+                    cmd_raw = raw
+                    t_change = t
+                c_new = c
+                if raw != c:
+                    # the delays drift with the supply pressure (the hold level before the move), the
+                    # stop delays with the load (the estimated one) too: one pushing the rod in stops
+                    # an extension sooner and carries a retraction on
+                    dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
+                    on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
+                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load, 0.0)
+                    on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
+                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load, 0.0)
+                    if c == 0.0:
+                        if t - t_change >= (on_e if raw > 0.0 else on_r):
+                            c_new = raw
+                    elif t - t_change >= (off_e if c > 0.0 else off_r):
+                        c_new = 0.0
+                        if raw != 0.0 and t - t_change >= (on_e if raw > 0.0 else on_r):
+                            c_new = raw
+                pi = p_in[j, i]
+                po = p_out[j, i]
+                # in range (a NaN compares false)
+                good = (pi >= -0.5e6) & (pi <= p_max) & (po >= -0.5e6) & (po <= p_max)
+                if c_new != c:  # a new effective command: a new move (or a hold)
+                    if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
+                        flag |= NO_HOLD_REFERENCE
+                    if observe and c != 0.0:  # the flow ended with a run-on that changes with the load
+                        s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
+                    if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
+                        post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
+                                               st[BIAS2])
+                        st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
+                        if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
+                            x = min(max(x + s_move * (post - load), 0.0), stroke)
+                        load = post
+                        for col in range(ACC_N, BIAS2 + 1):
+                            st[col] = 0.0
+                    c = c_new
+                    t_move = 0.0
+                    s_move = 0.0
+                    d_level = 0.0
+                    d_lvl = 0.0
+                    t_unsteady = 0.0
+                    t_snap = 0.0
+                    d_slow = 0.0
+                    d_peak = 0.0
+                    t_below = 0.0
+                    if c != 0.0:
+                        at_stop = 0.0
+                        if have_hold > 0.0:
+                            p_filt = p_hold
+                q = 0.0
+                if c == 0.0:
+                    # the supply pressure at rest, once the closing transient has passed: the
+                    # reference of the stop detector and of the supply relation
+                    if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
+                        n_hold += 1.0  # a plain mean of the first samples, then a running one
+                        running = n_hold * gain_h[i] >= 1.0
+                        w = gain_h[i] if running else 1.0 / n_hold
+                        delta = pi - p_hold
+                        p_hold += w * delta
+                        have_hold = 1.0
+                        if observe:  # the samples' variance, and the hold level's own: a bias of every drop
+                            st[HOLD_VAR] = (1.0 - w) * (st[HOLD_VAR] + w * delta * delta)
+                            st[HOLD_SE2] = st[HOLD_VAR] * (w / (2.0 - w) if running else 1.0 / n_hold)
+                elif at_stop > 0.0:
+                    flag |= AT_A_STOP
+                else:
+                    t_move += dt
+                    if good:
+                        # the load (+ pushes the rod in) opposes extension and helps retraction
+                        if c > 0.0:
+                            q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
+                        else:
+                            q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
+                        q_last = q
+                        # stop detector: the drop along the supply line (hold level - p_in) vanishes
+                        p_filt += gain_f[i] * (pi - p_filt)
+                        if have_hold > 0.0:
+                            d = p_hold - p_filt
+                            d_slow += gain_d[i] * (d - d_slow)
+                            if t_move > min_time:
+                                d_peak = max(d_peak, d_slow)
+                            below = (t_move > 2.0 * min_time) & (d < frac * d_peak)
+                            # the load observer learns where the move is steady: no command pending,
+                            # past the opening's ringing, the drop near its level (so not reaching a
+                            # stop). The level is the peak of a slow filter of the drop after the
+                            # ringing (the peak of a noisy one sits 3-4 sigma above it: on a small
+                            # drop, above the drop itself). A sample below the level is left out;
+                            # what was learnt is taken back only once the drop stays below for
+                            # stop_hold (not at the noise's brief dips on a small drop)
+                            steady = keep = False
+                            if observe:
+                                d_lvl += gain_l[i] * (d - d_lvl)
+                                if t_move > load_t0:
+                                    d_level = max(d_level, d_lvl)
+                                ready = (raw == c) & (t_move > load_t0)
+                                keep = ready & (d >= load_frac * d_level) & (d_slow >= load_frac * d_level)
+                                t_unsteady = 0.0 if keep else t_unsteady + dt
+                                steady = ready & (t_unsteady < stop_hold)
+                            if observe and not steady and st[ACC_N] > st[OK_N]:
+                                # what was learnt in the last 0.1-0.2 s may have seen a stop coming
+                                # (the drop falls only after the pressures surge): take it back
+                                new = _take_back(st, dt)
+                                t_snap = 0.0
+                                x += s_move * (new - load)
+                                load = new
+                            if observe and q > 0.0 and keep:
+                                t_snap += dt
+                                if t_snap >= SNAPSHOT:  # keep with a lag of one to two snapshots
+                                    st[OK_N], st[OK_S], st[OK_SS] = st[SNAP_N], st[SNAP_S], st[SNAP_SS]
+                                    st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[ACC_N], st[ACC_S], st[ACC_SS]
+                                    t_snap = 0.0
+                                # the filtered drop: the relation is concave, so noise on an
+                                # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
+                                q_s = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
+                                if c > 0.0:
+                                    drive = ain_e * pi - aout_e * po - f_e - load
+                                    gain = drive / (n_e * q)
+                                    n_exp = n_e
+                                else:
+                                    drive = ain_r * pi - aout_r * po - f_r + load
+                                    gain = -drive / (n_r * q)
+                                    n_exp = n_r
+                                # the load at which the model's flow equals the supply relation's
+                                # (Newton from the current one), and the relation's error as a load:
+                                # sup_err moves it by sup_err*drive/n, much more at 30 than at 5 MPa
+                                implied = min(max(load + gain * (q - q_s), -load_max), load_max)
+                                st[ACC_N] += 1.0
+                                st[ACC_S] += implied
+                                st[ACC_SS] += implied * implied
+                                # relative error of the relation, and its absolute error at small drops
+                                # with the hold level's standard error (the same for the whole move)
+                                rel = (sup_err * sup_err
+                                       + (drop_err * drop_err + st[HOLD_SE2]) / max(d_slow, drop_err) ** 2)
+                                b = math.sqrt(rel) * drive / n_exp
+                                st[BIAS2] = b * b
+                                new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
+                                                    dt, st[BIAS2])
+                                # what the move has integrated so far was with the old load: correct
+                                # it to the new one, to first order (s_move = dx/dload over the move)
+                                x += s_move * (new - load)
+                                load = new
+                                # the flow at this sample, with the new load
+                                if c > 0.0:
+                                    q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
+                                else:
+                                    q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
+                            t_below = t_below + dt if below else 0.0
+                            if d_peak > min_drop and t_below >= stop_hold:
+                                target = stroke if c > 0.0 else 0.0
+                                if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
+                                    x = target
+                                    sig = stop_sig
+                                    at_stop = 1.0
+                                    flag |= STOP_DETECTED
+                                    q = 0.0
+                                    if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
+                                        load = _take_back(st, dt)
+                                        t_snap = 0.0
+                                else:  # far from the stop: a stall, or a false alarm; say so, keep going
+                                    flag |= STALLED
+                                    t_below = 0.0
+                    else:
+                        q = q_last  # hold the last good flow through a dropout
+                    if q > 0.0:
+                        dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
+                        if observe and good:  # the move's sensitivity of x to the load, dx/dload
+                            if c > 0.0:
+                                drive = ain_e * pi - aout_e * po - f_e - load
+                                s_move -= n_e * dx / drive
+                            else:
+                                drive = ain_r * pi - aout_r * po - f_r + load
+                                s_move -= n_r * dx / drive
+                        x += dx if c > 0.0 else -dx
+                        # a bias in the flow model accumulates: the uncertainty grows with |dx|,
+                        # at the model's own rate, or at 100 % through a dropout
+                        sig += (sig_rel if good else 1.0) * dx
+                        x = min(max(x, 0.0), stroke)
+                if not good:
+                    flag |= BAD_SAMPLE
+                x_out[j, i] = x
+                sig_out[j, i] = min(sig, stroke)
+                q_out[j, i] = q
+                load_out[j, i] = load
+                flags_out[j, i] = flag
+            st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
+            st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
+            st[HAVE_T], st[HAVE_HOLD], st[T_BELOW] = have_t, have_hold, t_below
+            st[CMD_RAW], st[T_CHANGE] = cmd_raw, t_change
+            st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
+            st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
+            st[POW_INV], st[POW_P] = pw_inv, pw_p
+        return -1
+
+    return run
+
+
+_run_plain, _run_observed = _make_run(False), _make_run(True)
+
+
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
     time does not increase. Arrays are cylinder-major, (N, M): each cylinder runs through its
-    contiguous row with its state in locals."""
-    n, m = cmd.shape
-    if n == 0 or m == 0:
-        return -1
-    t_prev = state[0, T_LAST]
-    have = state[0, HAVE_T] > 0.0
-    steps = np.empty(m)  # one time axis for all cylinders: check it and take its steps once
-    for i in range(m):
-        if have and not time[i] > t_prev:
-            return i
-        steps[i] = time[i] - t_prev if have else 0.0
-        t_prev = time[i]
-        have = True
-    # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
-    gain_f, gain_d, gain_h, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    for i in range(m):
-        gain_l[i] = steps[i] / (TAU_LEVEL + steps[i])
-    taus = np.full(3, -1.0)
-    for j in range(n):
-        pr = prm[j]
-        if pr[TAU_F] != taus[0] or pr[TAU_D] != taus[1] or pr[TAU_HOLD] != taus[2]:
-            taus[0], taus[1], taus[2] = pr[TAU_F], pr[TAU_D], pr[TAU_HOLD]
-            for i in range(m):
-                gain_f[i] = steps[i] / (taus[0] + steps[i])
-                gain_d[i] = steps[i] / (taus[1] + steps[i])
-                gain_h[i] = steps[i] / (taus[2] + steps[i])
-        k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
-        k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
-        stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
-        inv_ain_e, inv_ain_r = 1.0 / ain_e, 1.0 / ain_r
-        frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
-        min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
-        on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
-        s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
-        p_ref = pr[DELAY_P_REF]
-        g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
-        sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
-        hold_settle, load_frac, load_t0 = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
-        load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
-        observe = sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
-        st = state[j]
-        x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
-        d_slow, d_peak, t_move, at_stop, q_last = st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST]
-        have_t, have_hold, t_below, cmd_raw, t_change = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE]
-        load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
-        if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
-            st[LOAD_VAR] = load_sig * load_sig
-        s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
-        pw_inv, pw_p = st[POW_INV], st[POW_P]
-        for i in range(m):
-            t = time[i]
-            flag = 0
-            dt = steps[i]
-            t_last = t
-            have_t = 1.0
-            # the valve acts on a command after its response time (per direction); a reversal
-            # is a close then an open, both timed from the one command
-            raw = cmd[j, i]
-            if raw != cmd_raw:
-                cmd_raw = raw
-                t_change = t
-            c_new = c
-            if raw != c:
-                # the delays drift with the supply pressure (the hold level before the move), the
-                # stop delays with the load (the estimated one) too: one pushing the rod in stops
-                # an extension sooner and carries a retraction on
-                dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
-                on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
-                off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load, 0.0)
-                on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
-                off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load, 0.0)
-                if c == 0.0:
-                    if t - t_change >= (on_e if raw > 0.0 else on_r):
-                        c_new = raw
-                elif t - t_change >= (off_e if c > 0.0 else off_r):
-                    c_new = 0.0
-                    if raw != 0.0 and t - t_change >= (on_e if raw > 0.0 else on_r):
-                        c_new = raw
-            pi = p_in[j, i]
-            po = p_out[j, i]
-            # in range (a NaN compares false)
-            good = (pi >= -0.5e6) & (pi <= p_max) & (po >= -0.5e6) & (po <= p_max)
-            if c_new != c:  # a new effective command: a new move (or a hold)
-                if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
-                    flag |= NO_HOLD_REFERENCE
-                if observe and c != 0.0:  # the flow ended with a run-on that changes with the load
-                    s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
-                if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
-                    post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
-                                           st[BIAS2])
-                    st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
-                    if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
-                        x = min(max(x + s_move * (post - load), 0.0), stroke)
-                    load = post
-                    for col in range(ACC_N, BIAS2 + 1):
-                        st[col] = 0.0
-                c = c_new
-                t_move = 0.0
-                s_move = 0.0
-                d_level = 0.0
-                d_lvl = 0.0
-                t_unsteady = 0.0
-                t_snap = 0.0
-                d_slow = 0.0
-                d_peak = 0.0
-                t_below = 0.0
-                if c != 0.0:
-                    at_stop = 0.0
-                    if have_hold > 0.0:
-                        p_filt = p_hold
-            q = 0.0
-            if c == 0.0:
-                # the supply pressure at rest, once the closing transient has passed: the
-                # reference of the stop detector and of the supply relation
-                if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
-                    n_hold += 1.0  # a plain mean of the first samples, then a running one
-                    running = n_hold * gain_h[i] >= 1.0
-                    w = gain_h[i] if running else 1.0 / n_hold
-                    delta = pi - p_hold
-                    p_hold += w * delta
-                    have_hold = 1.0
-                    if observe:  # the samples' variance, and the hold level's own: a bias of every drop
-                        st[HOLD_VAR] = (1.0 - w) * (st[HOLD_VAR] + w * delta * delta)
-                        st[HOLD_SE2] = st[HOLD_VAR] * (w / (2.0 - w) if running else 1.0 / n_hold)
-            elif at_stop > 0.0:
-                flag |= AT_A_STOP
-            else:
-                t_move += dt
-                if good:
-                    # the load (+ pushes the rod in) opposes extension and helps retraction
-                    if c > 0.0:
-                        q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
-                    else:
-                        q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
-                    q_last = q
-                    # stop detector: the drop along the supply line (hold level - p_in) vanishes
-                    p_filt += gain_f[i] * (pi - p_filt)
-                    if have_hold > 0.0:
-                        d = p_hold - p_filt
-                        d_slow += gain_d[i] * (d - d_slow)
-                        if t_move > min_time:
-                            d_peak = max(d_peak, d_slow)
-                        below = (t_move > 2.0 * min_time) & (d < frac * d_peak)
-                        # the load observer learns where the move is steady: no command pending,
-                        # past the opening's ringing, the drop near its level (so not reaching a
-                        # stop). The level is the peak of a slow filter of the drop after the
-                        # ringing (the peak of a noisy one sits 3-4 sigma above it: on a small
-                        # drop, above the drop itself). A sample below the level is left out;
-                        # what was learnt is taken back only once the drop stays below for
-                        # stop_hold (not at the noise's brief dips on a small drop)
-                        steady = keep = False
-                        if observe:
-                            d_lvl += gain_l[i] * (d - d_lvl)
-                            if t_move > load_t0:
-                                d_level = max(d_level, d_lvl)
-                            ready = (raw == c) & (t_move > load_t0)
-                            keep = ready & (d >= load_frac * d_level) & (d_slow >= load_frac * d_level)
-                            t_unsteady = 0.0 if keep else t_unsteady + dt
-                            steady = ready & (t_unsteady < stop_hold)
-                        if observe and not steady and st[ACC_N] > st[OK_N]:
-                            # what was learnt in the last 0.1-0.2 s may have seen a stop coming
-                            # (the drop falls only after the pressures surge): take it back
-                            new = _take_back(st, dt)
-                            t_snap = 0.0
-                            x += s_move * (new - load)
-                            load = new
-                        if observe and q > 0.0 and keep:
-                            t_snap += dt
-                            if t_snap >= SNAPSHOT:  # keep with a lag of one to two snapshots
-                                st[OK_N], st[OK_S], st[OK_SS] = st[SNAP_N], st[SNAP_S], st[SNAP_SS]
-                                st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[ACC_N], st[ACC_S], st[ACC_SS]
-                                t_snap = 0.0
-                            # the filtered drop: the relation is concave, so noise on an
-                            # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
-                            q_s = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
-                            if c > 0.0:
-                                drive = ain_e * pi - aout_e * po - f_e - load
-                                gain = drive / (n_e * q)
-                                n_exp = n_e
-                            else:
-                                drive = ain_r * pi - aout_r * po - f_r + load
-                                gain = -drive / (n_r * q)
-                                n_exp = n_r
-                            # the load at which the model's flow equals the supply relation's
-                            # (Newton from the current one), and the relation's error as a load:
-                            # sup_err moves it by sup_err*drive/n, much more at 30 than at 5 MPa
-                            implied = min(max(load + gain * (q - q_s), -load_max), load_max)
-                            st[ACC_N] += 1.0
-                            st[ACC_S] += implied
-                            st[ACC_SS] += implied * implied
-                            # relative error of the relation, and its absolute error at small drops
-                            # with the hold level's standard error (the same for the whole move)
-                            rel = sup_err * sup_err + (drop_err * drop_err + st[HOLD_SE2]) / max(d_slow, drop_err) ** 2
-                            b = math.sqrt(rel) * drive / n_exp
-                            st[BIAS2] = b * b
-                            new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
-                                                dt, st[BIAS2])
-                            # what the move has integrated so far was with the old load: correct
-                            # it to the new one, to first order (s_move = dx/dload over the move)
-                            x += s_move * (new - load)
-                            load = new
-                            # the flow at this sample, with the new load
-                            if c > 0.0:
-                                q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
-                            else:
-                                q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
-                        t_below = t_below + dt if below else 0.0
-                        if d_peak > min_drop and t_below >= stop_hold:
-                            target = stroke if c > 0.0 else 0.0
-                            if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
-                                x = target
-                                sig = stop_sig
-                                at_stop = 1.0
-                                flag |= STOP_DETECTED
-                                q = 0.0
-                                if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
-                                    load = _take_back(st, dt)
-                                    t_snap = 0.0
-                            else:  # far from the stop: a stall, or a false alarm; say so, keep going
-                                flag |= STALLED
-                                t_below = 0.0
-                else:
-                    q = q_last  # hold the last good flow through a dropout
-                if q > 0.0:
-                    dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
-                    if observe and good:  # the move's sensitivity of x to the load, dx/dload
-                        if c > 0.0:
-                            drive = ain_e * pi - aout_e * po - f_e - load
-                            s_move -= n_e * dx / drive
-                        else:
-                            drive = ain_r * pi - aout_r * po - f_r + load
-                            s_move -= n_r * dx / drive
-                    x += dx if c > 0.0 else -dx
-                    # a bias in the flow model accumulates: the uncertainty grows with |dx|,
-                    # at the model's own rate, or at 100 % through a dropout
-                    sig += (sig_rel if good else 1.0) * dx
-                    x = min(max(x, 0.0), stroke)
-            if not good:
-                flag |= BAD_SAMPLE
-            x_out[j, i] = x
-            sig_out[j, i] = min(sig, stroke)
-            q_out[j, i] = q
-            load_out[j, i] = load
-            flags_out[j, i] = flag
-        st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
-        st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
-        st[HAVE_T], st[HAVE_HOLD], st[T_BELOW], st[CMD_RAW], st[T_CHANGE] = have_t, have_hold, t_below, cmd_raw, t_change
-        st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
-        st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
-        st[POW_INV], st[POW_P] = pw_inv, pw_p
-    return -1
+    contiguous row with its state in locals; the loop with the observer's code only where a
+    cylinder has the observer on (a supply relation and ``OBSERVE``)."""
+    observed = bool(np.any((prm[:, SUP_A] + prm[:, SUP_B] > 0.0) & (prm[:, OBSERVE] > 0.0)))
+    kernel = _run_observed if observed else _run_plain
+    return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out)

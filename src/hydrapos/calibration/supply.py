@@ -96,23 +96,42 @@ def _standard_errors(jac: np.ndarray, resid: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
 
 
-def fit_supply_points(drop, flow) -> SupplyModel:
-    """Fit a, b (both >= 0) from steady (drop [Pa], inflow [m³/s]) pairs, least squares on the
-    drop relative to itself (every pressure weighs alike)."""
+def _error_model(resid, d) -> tuple[float, float]:
+    """The residuals' size against the drop, r² = σ_abs² + σ_rel²·d² (non-negative least
+    squares on the squared residuals): (σ_abs [Pa], σ_rel)."""
+    (var_abs, var_rel), _ = nnls(np.column_stack([np.ones(len(d)), d * d]), resid**2)
+    return float(np.sqrt(var_abs)), float(np.sqrt(var_rel))
+
+
+def fit_supply_points(drop, flow, iterations: int = 3) -> SupplyModel:
+    """Fit a, b (both >= 0) from steady (drop [Pa], inflow [m³/s]) pairs, by weighted least
+    squares on the drop: first relative to itself (every pressure weighs alike), then weighed
+    by the scatter the residuals show, σ² = σ_abs² + σ_rel²·d², re-estimated ``iterations``
+    times. The absolute part is mostly the hold level's noise (a mean of 0.5 s of samples at
+    rest: 3 kPa at Table 2's 0.1 MPa), which is 10 % of DN10's smallest drops and 0.2 % of its
+    largest: weighing every point alike would let the noisiest decide the relation at small
+    flows. On simulated bench sweeps the weighted fit's error at the retraction flows is
+    about half the unweighted one's on DN20 (10 seeds) and 10-20 % less on DN10."""
     d, q = np.asarray(drop, dtype=float), np.asarray(flow, dtype=float)
     ok = np.isfinite(d) & np.isfinite(q) & (q > 0) & (d > 0)
     if ok.sum() < 2:
         raise CalibrationError(f"the supply relation needs at least 2 moves with a supply drop, got {ok.sum()}")
     d, q = d[ok], q[ok]
-    basis = np.column_stack([q, q * q]) / d[:, None]
-    res = least_squares(lambda th: basis @ th - 1.0, x0=np.linalg.lstsq(basis, np.ones(len(d)), rcond=None)[0].clip(0),
-                        bounds=([0.0, 0.0], [np.inf, np.inf]))
-    a, b = (float(v) for v in res.x)
-    sa, sb = _standard_errors(basis, res.fun)
-    # the residuals' size against the drop: r² = σ_abs² + σ_rel²·d² (non-negative least squares)
-    (var_abs, var_rel), _ = nnls(np.column_stack([np.ones(len(d)), d * d]), (res.fun * d) ** 2)
-    return SupplyModel(a, b, sa, sb, int(ok.sum()), 100.0 * float(np.sqrt(np.mean(res.fun**2))),
-                       float(np.sqrt(var_abs)), float(np.sqrt(var_rel)))
+    basis = np.column_stack([q, q * q])
+    sigma = d  # relative to itself first
+    theta = np.linalg.lstsq(basis / sigma[:, None], np.ones(len(d)), rcond=None)[0].clip(0)
+    for k in range(iterations + 1):
+        w = basis / sigma[:, None]
+        res = least_squares(lambda th: w @ th - d / sigma, x0=theta, bounds=([0.0, 0.0], [np.inf, np.inf]))
+        theta = res.x
+        s_abs, s_rel = _error_model(basis @ theta - d, d)
+        if k == iterations or not s_abs + s_rel > 0:  # exact data: nothing to weigh by
+            break
+        sigma = np.sqrt(max(s_abs, 1.0) ** 2 + (s_rel * d) ** 2)
+    a, b = (float(v) for v in theta)
+    sa, sb = _standard_errors(w, res.fun)
+    rel = (basis @ theta) / d - 1.0
+    return SupplyModel(a, b, sa, sb, int(ok.sum()), 100.0 * float(np.sqrt(np.mean(rel**2))), s_abs, s_rel)
 
 
 def fit_supply_strokes(strokes, volumes) -> SupplyModel:

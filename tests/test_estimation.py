@@ -345,14 +345,16 @@ def test_load_observer_learns_from_a_small_supply_drop(dn10, calibration_dn10):
     """DN10 retracting at 5 MPa under an unknown 20 kN: the supply line's drop is only ~35 kPa
     and the 0.1 MPa sensor noise leaves ~7-11 kPa on its filtered values, so the drop dips below
     60 % of its level now and then. The observer must learn through those dips (it once took
-    back all it had learnt at every dip and ended each move at its prior, 0 kN): three runs,
-    each within 10 kN of the load (its own standard error is 8-10 kN here), and each stroke
-    error below 60 % of the model's that assumes no load (about 49 mm after 280 mm)."""
+    back all it had learnt at every dip and ended each move at its prior, 0 kN). Its own
+    standard error is 8-10 kN here, so over nine runs: the load's rms error within 8 kN
+    (measured 5.9 kN with a 0.5 s hold level, 6.0 with the 30 s one: a 2 s rest), every run
+    learnt (above 3 kN), and the stroke errors a third of the no-load model's on average
+    (measured 17 against 49 mm after 280 mm) and below 70 % of it in the worst run (63 %)."""
     from dataclasses import replace
 
     from hydrapos.estimation import EstimatorSettings
 
-    load, n = 20e3, 3
+    load, n = 20e3, 9
     sched = [replace(s, external_force=load) for s in (Step(0, 2.0), Step(-1, 15.0), Step(0, 1.0))]
     runs = Plant(dn10, n=n, supply_pressure=5e6, x0=0.8, seed=80).run(sched)
     p_in, p_out = (np.stack([r.measured[k] for r in runs]) for k in ("p_in", "p_out"))
@@ -365,30 +367,58 @@ def test_load_observer_learns_from_a_small_supply_drop(dn10, calibration_dn10):
         o = est.update_by_cylinder(runs[0].time, cmd, p_in, p_out)
         errors[observe] = np.abs(o["x"] - true_x).max(axis=1)
         if observe:
-            assert np.all(np.abs(o["load"][:, -1] - load) < 10e3), o["load"][:, -1]
-    assert np.all(errors[True] < 0.6 * errors[False]), (errors[True], errors[False])
+            found = o["load"][:, -1]
+            assert np.sqrt(np.mean((found - load) ** 2)) < 8e3 and np.all(found > 3e3), found
+    assert errors[True].mean() < 0.5 * errors[False].mean(), (errors[True], errors[False])
+    assert np.all(errors[True] < 0.7 * errors[False]), (errors[True], errors[False])
 
 
 def test_the_hold_levels_standard_error_by_hand():
-    """At rest the supply pressure's level is the mean of its samples, a plain one for the first
-    1/g = (tau_hold + dt)/dt = 1001 samples, then a running one of gain g. Its standard error
-    is shared by every drop of the next move, so the observer counts it: for white noise of
-    sigma = 0.1 MPa, sigma/sqrt(N) after N = 600 samples (4082 Pa), and sigma*sqrt(g/(2 - g)) =
-    0.1 MPa/sqrt(2001) = 2236 Pa for the running mean (the sample variance of 600 is good to
-    ~6 %, so 10 % tolerance)."""
+    """At rest the supply pressure is read by two means of its samples, each a plain one for
+    its first 1/g = (tau + dt)/dt samples and then a running one of gain g: over tau_hold
+    (0.5 s: 1001 samples) and over hold_memory (30 s: 60001). The long one is the level; its
+    standard error is shared by every drop of the next move, so the observer counts it. For
+    white noise of sigma = 0.1 MPa: sigma/sqrt(N) after N = 600 samples (4082 Pa) and after
+    20000 (10 s: 707 Pa); with hold_memory = tau_hold the level is the short mean,
+    sigma*sqrt(g/(2 - g)) = 0.1 MPa/sqrt(2001) = 2236 Pa after 10 s (the sample variance of 600
+    is good to ~6 %, so 10 % tolerance). The level itself is within 3 of its standard errors
+    of the true 20 MPa."""
     from hydrapos.estimation import EstimatorSettings
     from hydrapos.estimation import kernel as EK
 
-    settings = EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True)
-    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, settings=settings)
     rng = np.random.default_rng(5)
     m = 20000
     t = 1.0 + np.arange(m) * 0.0005  # later than hold_settle after the (never changed) command
     p = 20e6 + 0.1e6 * rng.standard_normal(m)
-    est.update(t[:600], np.zeros(600), p[:600], np.zeros(600))
-    assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(0.1e6 / np.sqrt(600), rel=0.1)
-    est.update(t[600:], np.zeros(m - 600), p[600:], np.zeros(m - 600))
-    assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(0.1e6 / np.sqrt(2001), rel=0.1)
+    for memory, se_end in ((30.0, 0.1e6 / np.sqrt(m)), (0.5, 0.1e6 / np.sqrt(2001))):
+        settings = EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True, hold_memory=memory)
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, settings=settings)
+        est.update(t[:600], np.zeros(600), p[:600], np.zeros(600))
+        assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(0.1e6 / np.sqrt(600), rel=0.1)
+        est.update(t[600:], np.zeros(m - 600), p[600:], np.zeros(m - 600))
+        assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(se_end, rel=0.1), memory
+        assert abs(est.state[0, EK.P_HOLD] - 20e6) < 3 * se_end
+
+
+def test_the_hold_level_follows_a_supply_that_moves():
+    """10 s at rest at 20 MPa, then another consumer lowers the supply by 50 kPa: the long
+    mean would take tens of seconds to follow, but it leaves the short one's 3 standard errors
+    (~7 kPa) within a fraction of a second and starts again from it, so 1.5 s later the level
+    is where the short mean is (within 50 kPa·exp(-1.5/0.5) = 2.5 kPa of the new supply, plus
+    its noise), not at the 30 s mean of both (which would be ~10 kPa off)."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    rng = np.random.default_rng(6)
+    m, k = 23000, 20000
+    t = 1.0 + np.arange(m) * 0.0005
+    p = 20e6 + 0.1e6 * rng.standard_normal(m)
+    p[k:] -= 50e3
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9,
+                          settings=EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True))
+    est.update(t, np.zeros(m), p, np.zeros(m))
+    assert est.state[0, EK.P_HOLD] == pytest.approx(20e6 - 50e3, abs=2.5e3 + 3 * 2.3e3)
+    assert np.sqrt(est.state[0, EK.HOLD_SE2]) < 3e3  # and says it is the short mean's
 
 
 def test_supply_relation_inverts_exactly():

@@ -18,14 +18,14 @@ from numba import njit
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
- LOAD_OFF_R) = range(43)
-N_PARAM = 43
+ LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT) = range(45)
+N_PARAM = 45
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
  ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P, D_LVL,
- T_UNSTEADY, HOLD_VAR, HOLD_SE2) = range(39)
-N_STATE = 39
+ T_UNSTEADY, HOLD_VAR, HOLD_SE2, P_FAST, N_FAST) = range(41)
+N_STATE = 41
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -93,6 +93,18 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     return k * p, inv_d0, p0
 
 
+@njit(cache=True, inline="always")
+def _mean_step(x, mean, n, gain):
+    """One more sample ``x`` into a mean: plain over the first samples, then running with
+    ``gain`` = dt/(tau + dt) once n·gain >= 1. Returns the mean, the count, the sample's
+    weight w, and the mean's variance as a multiple of the samples' (1/n plain, w/(2 − w)
+    running: the sum of the squared weights of an exponential mean)."""
+    n += 1.0
+    if n * gain >= 1.0:
+        return mean + gain * (x - mean), n, gain, gain / (2.0 - gain)
+    return mean + (x - mean) / n, n, 1.0 / n, 1.0 / n
+
+
 def _make_run(observer):
     """The loop, compiled with the load observer's code (``observer`` True; it runs for the
     cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the
@@ -114,18 +126,19 @@ def _make_run(observer):
             t_prev = time[i]
             have = True
         # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
-        gain_f, gain_d, gain_h, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+        gain_f, gain_d, gain_h, gain_s, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
         for i in range(m):
             gain_l[i] = steps[i] / (TAU_LEVEL + steps[i])
-        taus = np.full(3, -1.0)
+        taus = np.full(4, -1.0)
         for j in range(n):
             pr = prm[j]
-            if pr[TAU_F] != taus[0] or pr[TAU_D] != taus[1] or pr[TAU_HOLD] != taus[2]:
-                taus[0], taus[1], taus[2] = pr[TAU_F], pr[TAU_D], pr[TAU_HOLD]
+            if pr[TAU_F] != taus[0] or pr[TAU_D] != taus[1] or pr[TAU_HOLD] != taus[2] or pr[HOLD_MEMORY] != taus[3]:
+                taus[0], taus[1], taus[2], taus[3] = pr[TAU_F], pr[TAU_D], pr[TAU_HOLD], pr[HOLD_MEMORY]
                 for i in range(m):
                     gain_f[i] = steps[i] / (taus[0] + steps[i])
                     gain_d[i] = steps[i] / (taus[1] + steps[i])
                     gain_h[i] = steps[i] / (taus[2] + steps[i])
+                    gain_s[i] = steps[i] / (taus[3] + steps[i])
             k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
             k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
             stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
@@ -146,6 +159,7 @@ def _make_run(observer):
             have_t, have_hold, t_below = st[HAVE_T], st[HAVE_HOLD], st[T_BELOW]
             cmd_raw, t_change = st[CMD_RAW], st[T_CHANGE]
             load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
+            p_fast, n_fast, hold_var, drift = st[P_FAST], st[N_FAST], st[HOLD_VAR], pr[HOLD_DRIFT]
             if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
                 st[LOAD_VAR] = load_sig * load_sig
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
@@ -216,15 +230,20 @@ def _make_run(observer):
                     # the supply pressure at rest, once the closing transient has passed: the
                     # reference of the stop detector and of the supply relation
                     if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
-                        n_hold += 1.0  # a plain mean of the first samples, then a running one
-                        running = n_hold * gain_h[i] >= 1.0
-                        w = gain_h[i] if running else 1.0 / n_hold
-                        delta = pi - p_hold
-                        p_hold += w * delta
+                        # two means of the samples at rest: over tau_hold, and over hold_memory
+                        # as long as the supply stays where the short one says (within hold_drift
+                        # standard errors of their difference); the long one is the level. The
+                        # samples' variance gives their standard errors: the level's is a bias
+                        # every drop of the next move shares (the load observer's error model)
+                        delta = pi - p_fast
+                        p_fast, n_fast, w, f_fast = _mean_step(pi, p_fast, n_fast, gain_h[i])
+                        hold_var = (1.0 - w) * (hold_var + w * delta * delta)
+                        p_hold, n_hold, _, f_slow = _mean_step(pi, p_hold, n_hold, gain_s[i])
+                        if (p_hold - p_fast) ** 2 > drift * drift * hold_var * (f_fast + f_slow):
+                            p_hold, n_hold, f_slow = p_fast, min(n_fast, 1.0 / f_fast), f_fast  # it moved
                         have_hold = 1.0
-                        if observe:  # the samples' variance, and the hold level's own: a bias of every drop
-                            st[HOLD_VAR] = (1.0 - w) * (st[HOLD_VAR] + w * delta * delta)
-                            st[HOLD_SE2] = st[HOLD_VAR] * (w / (2.0 - w) if running else 1.0 / n_hold)
+                        if observe:
+                            st[HOLD_SE2] = hold_var * f_slow
                 elif at_stop > 0.0:
                     flag |= AT_A_STOP
                 else:
@@ -351,6 +370,7 @@ def _make_run(observer):
             st[HAVE_T], st[HAVE_HOLD], st[T_BELOW] = have_t, have_hold, t_below
             st[CMD_RAW], st[T_CHANGE] = cmd_raw, t_change
             st[LOAD], st[T_SNAP], st[N_HOLD] = load, t_snap, n_hold
+            st[P_FAST], st[N_FAST], st[HOLD_VAR] = p_fast, n_fast, hold_var
             st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
             st[POW_INV], st[POW_P] = pw_inv, pw_p
         return -1

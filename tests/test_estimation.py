@@ -402,8 +402,8 @@ def test_the_hold_levels_standard_error_by_hand():
 
 def test_the_hold_level_follows_a_supply_that_moves():
     """10 s at rest at 20 MPa, then another consumer lowers the supply by 50 kPa: the long
-    mean would take tens of seconds to follow, but it leaves the short one's 3 standard errors
-    (~7 kPa) within a fraction of a second and starts again from it, so 1.5 s later the level
+    mean would take tens of seconds to follow, but it leaves the short one's 4 standard errors
+    (~9 kPa) within a fraction of a second and starts again from it, so 1.5 s later the level
     is where the short mean is (within 50 kPa·exp(-1.5/0.5) = 2.5 kPa of the new supply, plus
     its noise), not at the 30 s mean of both (which would be ~10 kPa off)."""
     from hydrapos.estimation import EstimatorSettings
@@ -419,6 +419,29 @@ def test_the_hold_level_follows_a_supply_that_moves():
     est.update(t, np.zeros(m), p, np.zeros(m))
     assert est.state[0, EK.P_HOLD] == pytest.approx(20e6 - 50e3, abs=2.5e3 + 3 * 2.3e3)
     assert np.sqrt(est.state[0, EK.HOLD_SE2]) < 3e3  # and says it is the short mean's
+
+
+def test_noise_alone_rarely_restarts_the_hold_level():
+    """White noise at rest for 30 s on 200 cylinders: the long mean's difference from the short
+    one has about the short one's standard error, and is looked at 2000 times a second; at 4
+    standard errors (one-sided tails 3e-5) a restart comes in a few % of the rests (measured
+    3.5 %), at 3 (1.3e-3) in about half (44.5 %)."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    n, m = 200, 60000
+    t = 0.5 + np.arange(1, m + 1) * 5e-4
+    p = 10e6 + 0.1e6 * np.random.default_rng(3).standard_normal((n, m))
+    restarted = {}
+    for drift in (3.0, 4.0):
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=n,
+                              settings=EstimatorSettings(hold_drift=drift))
+        counts = []
+        for k in range(0, m, 2000):
+            est.update_by_cylinder(t[k:k + 2000], np.zeros((n, 2000)), p[:, k:k + 2000], np.zeros((n, 2000)))
+            counts.append(est.state[:, EK.N_HOLD].copy())
+        restarted[drift] = float((np.diff(counts, axis=0) < 0).any(axis=0).mean())
+    assert restarted[4.0] < 0.05 < 0.3 < restarted[3.0], restarted
 
 
 def test_supply_relation_inverts_exactly():

@@ -99,14 +99,15 @@ class EstimatorSettings:
       0.002 MPa, 0.5 % of the smallest supply drop of the DN20 preset), read from
       ``hold_settle`` 0.6 s after the valve closed: the water hammer in the supply line rings
       for that long (±2 MPa at 0.1 s, 0.4 MPa at 0.25 s, 0.07 MPa at 0.4 s on the DN20 preset);
-    - ``hold_memory`` 30 s, ``hold_drift`` 3: the hold level is a second mean of the same
+    - ``hold_memory`` 30 s, ``hold_drift`` 4: the hold level is a second mean of the same
       samples over up to ``hold_memory`` (a plain mean until then), across rests, for as long
       as it stays within ``hold_drift`` standard errors of the ``tau_hold`` mean; where it
       leaves them the supply has moved and it starts again from the short mean. On a steady
       supply a 10 s rest reads the level to 0.7 kPa instead of 2.2 (0.1 MPa noise): what the
-      load observer needs on DN10, whose drops a 20 kN load moves by 4-6 kPa. A supply that
-      moves by less than about 3 × 2.2 kPa is not seen move, and biases the level by up to that
-      much; ``hold_memory`` = ``tau_hold`` is the single short mean.
+      load observer needs on DN10, whose drops a 20 kN load moves by 4-6 kPa. At 4 standard
+      errors the noise alone restarts it in 2 % of 30 s rests (at 3: half of them); a supply
+      that moves by less than about 4 × 2.2 kPa is not seen move and biases the level by up to
+      that much. ``hold_memory`` = ``tau_hold`` is the single short mean.
     """
 
     sigma_rel: float = 0.01
@@ -142,7 +143,7 @@ class EstimatorSettings:
     tau_hold: float = 0.5
     hold_settle: float = 0.6
     hold_memory: float = 30.0
-    hold_drift: float = 3.0
+    hold_drift: float = 4.0
 
 
 #: kernel parameter column -> the EstimatorSettings field it holds (the same for every cylinder);

@@ -94,15 +94,16 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
 
 
 @njit(cache=True, inline="always")
-def _mean_step(x, mean, n, gain):
+def _mean_step(x, mean, n, gain, fvar):
     """One more sample ``x`` into a mean: plain over the first samples, then running with
     ``gain`` = dt/(tau + dt) once n·gain >= 1. Returns the mean, the count, the sample's
-    weight w, and the mean's variance as a multiple of the samples' (1/n plain, w/(2 − w)
-    running: the sum of the squared weights of an exponential mean)."""
+    weight w, and the mean's variance as a multiple of the samples' (1/n plain; running
+    ``fvar`` = g/(2 − g), the sum of the squared weights of an exponential mean)."""
     n += 1.0
     if n * gain >= 1.0:
-        return mean + gain * (x - mean), n, gain, gain / (2.0 - gain)
-    return mean + (x - mean) / n, n, 1.0 / n, 1.0 / n
+        return mean + gain * (x - mean), n, gain, fvar
+    w = 1.0 / n
+    return mean + w * (x - mean), n, w, w
 
 
 def _make_run(observer):
@@ -127,6 +128,7 @@ def _make_run(observer):
             have = True
         # the filters' gains dt/(tau + dt) per sample, shared by cylinders with the same taus
         gain_f, gain_d, gain_h, gain_s, gain_l = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+        fvar_h, fvar_s = np.empty(m), np.empty(m)  # the running means' variance factors g/(2 - g)
         for i in range(m):
             gain_l[i] = steps[i] / (TAU_LEVEL + steps[i])
         taus = np.full(4, -1.0)
@@ -139,6 +141,8 @@ def _make_run(observer):
                     gain_d[i] = steps[i] / (taus[1] + steps[i])
                     gain_h[i] = steps[i] / (taus[2] + steps[i])
                     gain_s[i] = steps[i] / (taus[3] + steps[i])
+                    fvar_h[i] = gain_h[i] / (2.0 - gain_h[i])
+                    fvar_s[i] = gain_s[i] / (2.0 - gain_s[i])
             k_e, f_e, n_e, ain_e, aout_e = pr[K_E], pr[F_E], pr[N_E], pr[AIN_E], pr[AOUT_E]
             k_r, f_r, n_r, ain_r, aout_r = pr[K_R], pr[F_R], pr[N_R], pr[AIN_R], pr[AOUT_R]
             stroke, sig_rel, p_max = pr[STROKE], pr[SIG_REL], pr[P_MAX]
@@ -236,9 +240,9 @@ def _make_run(observer):
                         # samples' variance gives their standard errors: the level's is a bias
                         # every drop of the next move shares (the load observer's error model)
                         delta = pi - p_fast
-                        p_fast, n_fast, w, f_fast = _mean_step(pi, p_fast, n_fast, gain_h[i])
+                        p_fast, n_fast, w, f_fast = _mean_step(pi, p_fast, n_fast, gain_h[i], fvar_h[i])
                         hold_var = (1.0 - w) * (hold_var + w * delta * delta)
-                        p_hold, n_hold, _, f_slow = _mean_step(pi, p_hold, n_hold, gain_s[i])
+                        p_hold, n_hold, _, f_slow = _mean_step(pi, p_hold, n_hold, gain_s[i], fvar_s[i])
                         if (p_hold - p_fast) ** 2 > drift * drift * hold_var * (f_fast + f_slow):
                             p_hold, n_hold, f_slow = p_fast, min(n_fast, 1.0 / f_fast), f_fast  # it moved
                         have_hold = 1.0

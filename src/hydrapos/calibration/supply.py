@@ -110,8 +110,11 @@ def fit_supply_points(drop, flow, iterations: int = 3) -> SupplyModel:
     times. The absolute part is mostly the hold level's noise (a mean of 0.5 s of samples at
     rest: 3 kPa at Table 2's 0.1 MPa), which is 10 % of DN10's smallest drops and 0.2 % of its
     largest: weighing every point alike would let the noisiest decide the relation at small
-    flows. On simulated bench sweeps the weighted fit's error at the retraction flows is
-    about half the unweighted one's on DN20 (10 seeds) and 10-20 % less on DN10."""
+    flows. Over ten simulated calibrations the weighted fit errs less at the smallest flows:
+    from sensor logs at DN20's retraction flows about half as much (0.6 against 1.4 kPa rms at
+    51 L/min), on DN10 10-20 % less; from the closures 1.5 against 1.9 kPa (DN20, 50 L/min) and
+    1.0 against 1.3 (DN10, 13 L/min), though slightly more at DN10's middle flows (1.9 against
+    1.7 kPa at 38 L/min) and not on every single calibration."""
     d, q = np.asarray(drop, dtype=float), np.asarray(flow, dtype=float)
     ok = np.isfinite(d) & np.isfinite(q) & (q > 0) & (d > 0)
     if ok.sum() < 2:

@@ -95,7 +95,7 @@ class EstimatorSettings:
       error is small at 5 MPa and large at 30 MPa, where a load matters less to the flow. The
       part of the move already integrated is corrected to the new load (first order). Bounded
       by ``load_max`` 300 kN;
-    - ``tau_hold`` 0.5 s: the mean of the supply pressure at rest (0.1 MPa noise falls to
+    - ``tau_hold`` 0.5 s: the short mean of the supply pressure at rest (0.1 MPa noise falls to
       0.002 MPa, 0.5 % of the smallest supply drop of the DN20 preset), read from
       ``hold_settle`` 0.6 s after the valve closed: the water hammer in the supply line rings
       for that long (±2 MPa at 0.1 s, 0.4 MPa at 0.25 s, 0.07 MPa at 0.4 s on the DN20 preset);
@@ -105,7 +105,7 @@ class EstimatorSettings:
       leaves them the supply has moved and it starts again from the short mean. On a steady
       supply a 10 s rest reads the level to 0.7 kPa instead of 2.2 (0.1 MPa noise): what the
       load observer needs on DN10, whose drops a 20 kN load moves by 4-6 kPa. At 4 standard
-      errors the noise alone restarts it in 2 % of 30 s rests (at 3: half of them); a supply
+      errors the noise alone restarts it in 2-4 % of 30 s rests (at 3: half of them); a supply
       that moves by less than about 4 × 2.2 kPa is not seen move and biases the level by up to
       that much. ``hold_memory`` = ``tau_hold`` is the single short mean.
     """

@@ -235,8 +235,9 @@ def _make_run(observer):
                     # reference of the stop detector and of the supply relation
                     if good and raw == 0.0 and (have_hold == 0.0 or t - t_change >= hold_settle):
                         # two means of the samples at rest: over tau_hold, and over hold_memory
-                        # as long as the supply stays where the short one says (within hold_drift
-                        # standard errors of their difference); the long one is the level. The
+                        # as long as the supply stays where the short one says (their difference
+                        # within hold_drift times the root of their variances' sum, a bound on
+                        # the difference's own); the long one is the level. The
                         # samples' variance gives their standard errors: the level's is a bias
                         # every drop of the next move shares (the load observer's error model)
                         delta = pi - p_fast

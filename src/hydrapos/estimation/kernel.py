@@ -386,11 +386,21 @@ def _make_run(observer):
 _run_plain, _run_observed = _make_run(False), _make_run(True)
 
 
+@njit(cache=True)
+def _observes(prm):
+    """Whether any cylinder has the load observer on (a supply relation and ``OBSERVE``): a
+    compiled loop, since the closed loop asks at every sample (numpy's test took 8 µs of a
+    37 µs ``update`` there)."""
+    for j in range(prm.shape[0]):
+        if prm[j, OBSERVE] > 0.0 and prm[j, SUP_A] + prm[j, SUP_B] > 0.0:
+            return True
+    return False
+
+
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
     time does not increase. Arrays are cylinder-major, (N, M): each cylinder runs through its
     contiguous row with its state in locals; the loop with the observer's code only where a
     cylinder has the observer on (a supply relation and ``OBSERVE``)."""
-    observed = bool(np.any((prm[:, SUP_A] + prm[:, SUP_B] > 0.0) & (prm[:, OBSERVE] > 0.0)))
-    kernel = _run_observed if observed else _run_plain
+    kernel = _run_observed if _observes(prm) else _run_plain
     return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out)

@@ -110,7 +110,7 @@ def _make_run(observer):
     """The loop, compiled with the load observer's code (``observer`` True; it runs for the
     cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the
     compiler, and the loop without the observer's code keeps more of its state in registers
-    (about 8 % faster, benchmarks/estimation.py's synthetic and simulated faces)."""
+    (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces)."""
 
     @njit(cache=True, error_model="numpy")
     def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
@@ -237,9 +237,9 @@ def _make_run(observer):
                         # two means of the samples at rest: over tau_hold, and over hold_memory
                         # as long as the supply stays where the short one says (their difference
                         # within hold_drift times the root of their variances' sum, a bound on
-                        # the difference's own); the long one is the level. The
-                        # samples' variance gives their standard errors: the level's is a bias
-                        # every drop of the next move shares (the load observer's error model)
+                        # the difference's own); the long one is the level. The samples' variance
+                        # gives their standard errors: the level's is a bias every drop of the
+                        # next move shares (the load observer's error model)
                         delta = pi - p_fast
                         p_fast, n_fast, w, f_fast = _mean_step(pi, p_fast, n_fast, gain_h[i], fvar_h[i])
                         hold_var = (1.0 - w) * (hold_var + w * delta * delta)

@@ -388,7 +388,7 @@ def test_the_hold_levels_standard_error_by_hand():
 
     rng = np.random.default_rng(5)
     m = 20000
-    t = 1.0 + np.arange(m) * 0.0005  # later than hold_settle after the (never changed) command
+    t = 1.0 + np.arange(m) * 0.0005
     p = 20e6 + 0.1e6 * rng.standard_normal(m)
     for memory, se_end in ((30.0, 0.1e6 / np.sqrt(m)), (0.5, 0.1e6 / np.sqrt(2001))):
         settings = EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True, hold_memory=memory)
@@ -398,6 +398,53 @@ def test_the_hold_levels_standard_error_by_hand():
         est.update(t[600:], np.zeros(m - 600), p[600:], np.zeros(m - 600))
         assert np.sqrt(est.state[0, EK.HOLD_SE2]) == pytest.approx(se_end, rel=0.1), memory
         assert abs(est.state[0, EK.P_HOLD] - 20e6) < 3 * se_end
+
+
+def test_a_rest_before_any_command_counts_from_its_first_sample():
+    """Before the first command nothing has just closed, so the supply level is every sample
+    at rest from the first, wherever the clock starts (it was the first sample and then none
+    for hold_settle when the clock started at 0: 0.6 of a 1 s rest lost). Expected by hand:
+    the plain mean of the 2000 samples (the long mean is plain for its first 60000). After a
+    1 s move and 1 s at rest, the samples from hold_settle (0.6 s) after the close are added:
+    (1.0 - 0.6) / 0.5 ms = 800, within one."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    rng = np.random.default_rng(8)
+    p = 20e6 + 0.1e6 * rng.standard_normal(2000)
+    for t0 in (0.0, 1000.0):
+        t = t0 + np.arange(2000) * 0.0005
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9,
+                              settings=EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True))
+        est.update(t, np.zeros(2000), p, np.zeros(2000))
+        assert est.state[0, EK.N_HOLD] == 2000
+        assert est.state[0, EK.P_HOLD] == pytest.approx(np.mean(p), rel=1e-12)
+        t_more = t[-1] + 0.0005 * np.arange(1, 4001)
+        cmd = np.r_[np.ones(2000), np.zeros(2000)]
+        est.update(t_more, cmd, 20e6 + 0.1e6 * rng.standard_normal(4000), np.zeros(4000))
+        assert abs(est.state[0, EK.N_HOLD] - 2800) <= 1
+
+
+def test_the_load_observer_learns_within_a_short_move(dn20, calibration):
+    """A 0.8 s extension under an unknown 20 kN load after a 1 s rest, at 6, 9 and 15 MPa:
+    the observer takes evidence from load_min_time (0.15 s) into the move, so it finds the
+    load within the move (measured 16-20 kN; within 5 kN asserted) and the stroke at its end
+    errs by under 40 % of what the no-load model's does (measured 8-22 %). Waiting 0.5 s, as
+    before, left such moves with no evidence at all: the load stayed 0."""
+    from hydrapos.estimation import EstimatorSettings
+
+    load = 20e3
+    sched = [Step(0, 1.0, external_force=load), Step(1, 0.8, external_force=load), Step(0, 1.0, external_force=load)]
+    for p, seed in ((6e6, 11), (9e6, 12), (15e6, 13)):
+        r = Plant(dn20, supply_pressure=p, seed=seed).run(sched)[0]
+        ends = {}
+        for observe in (False, True):
+            est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20",
+                                                   settings=EstimatorSettings(observe_load=observe))
+            o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+            ends[observe] = abs(o["x"][-1] - r.true["x"][-1])
+        assert o["load"][-1] == pytest.approx(load, abs=5e3), p
+        assert ends[True] < 0.4 * ends[False], p
 
 
 def test_the_hold_level_follows_a_supply_that_moves():

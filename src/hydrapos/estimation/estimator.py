@@ -75,8 +75,8 @@ class EstimatorSettings:
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
-      (``load_min_time`` 0.5 s past its start, when the supply line's ringing after the
-      opening has died down to ~1 % of the flow; no command pending; the filtered supply drop
+      (``load_min_time`` 0.15 s past its start: chosen by the stroke error on held-out DN20
+      runs, docs/estimation.md; no command pending; the filtered supply drop
       above ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the
       peak of the drop filtered over 0.2 s) each sample gives the load at which the cylinder
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
@@ -136,7 +136,7 @@ class EstimatorSettings:
     load_step: float = 5e3
     load_max: float = 300e3
     load_fraction: float = 0.6
-    load_min_time: float = 0.5
+    load_min_time: float = 0.15
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -205,6 +205,10 @@ class StrokeEstimator:
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
         self.state[:, EK.LOAD] = self.state[:, EK.LOAD_PRIOR] = np.broadcast_to(load0, (self.n,))
+        # no command has changed yet: a valve that closed before the first sample is no reason to
+        # wait for the supply to settle (else the hold level's first hold_settle of samples were
+        # left out wherever the clock starts at 0)
+        self.state[:, EK.T_CHANGE] = -np.inf
         self.samples_seen = 0
 
     @classmethod

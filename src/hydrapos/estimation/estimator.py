@@ -75,8 +75,11 @@ class EstimatorSettings:
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
-      (``load_min_time`` 0.15 s past its start: chosen by the stroke error on held-out DN20
-      runs, docs/estimation.md; no command pending; the filtered supply drop
+      (``load_min_time`` 0.15 s past its start extending, ``load_min_time_retract`` 0.5 s
+      retracting: while the hoses fill the supply relation and the model disagree, on DN20
+      extending by less than 5 % from 0.2 s on, retracting by up to 2.6 times until 0.5 s, as
+      the check valve's pilot lifts; chosen by the stroke error of held-out runs in open and
+      closed loop, docs/estimation.md; None: as extending; no command pending; the filtered supply drop
       above ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the
       peak of the drop filtered over 0.2 s) each sample gives the load at which the cylinder
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
@@ -137,6 +140,7 @@ class EstimatorSettings:
     load_max: float = 300e3
     load_fraction: float = 0.6
     load_min_time: float = 0.15
+    load_min_time_retract: float | None = 0.5
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -200,6 +204,7 @@ class StrokeEstimator:
         for column, name in SETTING_COLUMNS.items():
             self.prm[:, column] = getattr(st, name)
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
+        self.prm[:, EK.LOAD_MIN_TIME_R] = st.load_min_time if st.load_min_time_retract is None else st.load_min_time_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))

@@ -18,8 +18,8 @@ from numba import njit
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
- LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT) = range(45)
-N_PARAM = 45
+ LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R) = range(46)
+N_PARAM = 46
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
@@ -37,6 +37,7 @@ T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independ
 MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its scatter is known)
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
 TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
+LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
 
 
 @njit(cache=True, inline="always")
@@ -154,7 +155,7 @@ def _make_run(observer):
             p_ref = pr[DELAY_P_REF]
             g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
             sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
-            hold_settle, load_frac, load_t0 = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME]
+            hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
             observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
             st = state[j]
@@ -278,7 +279,8 @@ def _make_run(observer):
                             steady = keep = False
                             if observe:
                                 d_lvl += gain_l[i] * (d - d_lvl)
-                                if t_move > load_t0:
+                                load_t0 = load_t0_e if c > 0.0 else load_t0_r
+                                if t_move > LEVEL_FROM:
                                     d_level = max(d_level, d_lvl)
                                 ready = (raw == c) & (t_move > load_t0)
                                 keep = ready & (d >= load_frac * d_level) & (d_slow >= load_frac * d_level)

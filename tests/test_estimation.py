@@ -427,10 +427,10 @@ def test_a_rest_before_any_command_counts_from_its_first_sample():
 
 def test_the_load_observer_learns_within_a_short_move(dn20, calibration):
     """A 0.8 s extension under an unknown 20 kN load after a 1 s rest, at 6, 9 and 15 MPa:
-    the observer takes evidence from load_min_time (0.15 s) into the move, so it finds the
-    load within the move (measured 16-20 kN; within 5 kN asserted) and the stroke at its end
-    errs by under 40 % of what the no-load model's does (measured 8-22 %). Waiting 0.5 s, as
-    before, left such moves with no evidence at all: the load stayed 0."""
+    the observer takes an extension's evidence from load_min_time (0.15 s) into the move, so
+    it finds the load within the move (measured 18.6-19.3 kN; within 5 kN asserted) and the
+    stroke at its end errs by under 40 % of what the no-load model's does (measured 11-23 %).
+    Waiting 0.5 s, as before, left such moves with no evidence at all: the load stayed 0."""
     from hydrapos.estimation import EstimatorSettings
 
     load = 20e3

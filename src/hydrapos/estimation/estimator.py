@@ -81,7 +81,7 @@ class EstimatorSettings:
       the check valve's pilot lifts; chosen by the stroke error of held-out runs in open and
       closed loop, docs/estimation.md; None: as extending; no command pending; the filtered supply drop
       above ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the
-      peak of the drop filtered over 0.2 s) each sample gives the load at which the cylinder
+      peak of the drop filtered over 0.2 s, from 0.5 s into the move) each sample gives the load at which the cylinder
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's

@@ -76,12 +76,13 @@ class EstimatorSettings:
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
       (``load_min_time`` 0.15 s past its start extending, ``load_min_time_retract`` 0.5 s
-      retracting: while the hoses fill the supply relation and the model disagree, on DN20
-      extending by less than 5 % from 0.2 s on, retracting by up to 2.6 times until 0.5 s, as
-      the check valve's pilot lifts; chosen by the stroke error of held-out runs in open and
-      closed loop, docs/estimation.md; None: as extending; no command pending; the filtered supply drop
-      above ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the
-      peak of the drop filtered over 0.2 s, from 0.5 s into the move) each sample gives the load at which the cylinder
+      retracting, None: as extending. While the hoses fill the supply relation and the model
+      disagree: on DN20 extending by less than 5 % from 0.3 s on (0.2 s at 25 MPa), retracting
+      by up to 2.6 times until 0.5 s, as the check valve's pilot lifts; the times were chosen
+      by the stroke error of held-out runs in open and closed loop, docs/estimation.md. No
+      command pending; the filtered supply drop above ``load_fraction`` 0.6 of its level, so
+      not running into a stop; the level is the peak of the drop filtered over 0.2 s, from
+      0.5 s into the move) each sample gives the load at which the cylinder
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's
@@ -151,7 +152,7 @@ class EstimatorSettings:
 
 
 #: kernel parameter column -> the EstimatorSettings field it holds (the same for every cylinder);
-#: the retraction's delays default to the extension's and are set apart
+#: the retraction's delays and observer start default to the extension's and are set apart
 SETTING_COLUMNS = {
     EK.SIG_REL: "sigma_rel", EK.P_MAX: "p_max", EK.TAU_F: "tau_fast", EK.TAU_D: "tau_slow",
     EK.STOP_FRAC: "stop_fraction", EK.STOP_MIN_DROP: "stop_min_drop", EK.STOP_MIN_TIME: "stop_min_time",
@@ -204,8 +205,9 @@ class StrokeEstimator:
         for column, name in SETTING_COLUMNS.items():
             self.prm[:, column] = getattr(st, name)
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
-        self.prm[:, EK.LOAD_MIN_TIME_R] = st.load_min_time if st.load_min_time_retract is None else st.load_min_time_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
+        self.prm[:, EK.LOAD_MIN_TIME_R] = (st.load_min_time if st.load_min_time_retract is None
+                                           else st.load_min_time_retract)
         self.state = np.zeros((self.n, EK.N_STATE))
         self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))

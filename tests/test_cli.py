@@ -105,6 +105,8 @@ ERRORS = [
     (["params", "show", "nope"], "unknown preset 'nope'"),
     (["steady", "--preset", "paper-dn20", "--params", "x.toml", "--p-in", "10"], "not both"),
     (["steady"], "give --p-in or --sweep"),
+    (["compare", "--quick", "--out", "unused", "--strategy", "pressure-based", "--strategy", "by-guess"],
+     "unknown strategy 'by-guess' (known: time-based, pressure-based"),
     (["steady", "--sweep", "5:31.5"], "START:STOP:COUNT"),
     (["steady", "--sweep", "30:5:3"], "START <= STOP"),
     (["steady", "--p-in", "abc"], "'abc' is not a valid float"),

@@ -437,24 +437,38 @@ def _plot_estimate(df, path, title):
     save(fig, path)
 
 
+def _known_strategies(ctx, param, value):
+    """The --strategy names, checked against the comparison's (imported only when given)."""
+    if not value:
+        return ()
+    from hydrapos.control.compare import STRATEGIES
+
+    unknown = [v for v in value if v not in STRATEGIES]
+    if unknown:
+        raise click.BadParameter(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
+    return tuple(dict.fromkeys(value))
+
+
 @cli.command("compare")
 @circuit_options
 @click.option("--quick", is_flag=True, help="The reduced grid: one circuit, 24 conditions (about a minute on 2 cores).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Folder for runs.csv, summary.json, bands.json and the figures.")
-def compare_cmd(preset, params_file, quick, out_dir):
+@click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
+              help="Run only this strategy, named as in the summary (repeat for several); default all six.")
+def compare_cmd(preset, params_file, quick, out_dir, strategies):
     """Run time-based, pressure-based (with and without the load observer) and sensor-feedback
     control over a grid of supply pressures, loads, moves, pipe layouts and valve response
     times on the simulator; print the error per strategy and pressure. The full grid (without
     --quick) runs DN10 and DN20 unless a circuit is given."""
-    from hydrapos.control.compare import compare
+    from hydrapos.control.compare import STRATEGIES, compare
 
     if quick or preset or params_file:
         circuit = pick_circuit(preset, params_file)
         circuits = {circuit.name: circuit}
     else:
         circuits = {name: load_preset(name) for name in ("paper-dn20", "paper-dn10")}
-    summary = compare(circuits, out_dir, quick=quick)
+    summary = compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES)
     click.echo(format_summary(summary))
     click.echo(f"written to {out_dir}")
 

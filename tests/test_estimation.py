@@ -222,14 +222,33 @@ def test_the_stop_delay_changes_with_the_assumed_load_by_hand():
     assert o["x"][-1] == pytest.approx(0.137392 * (1.0 + 0.060 - 0.0005), rel=1e-4)
 
 
+def test_at_a_reversal_the_old_flow_ends_without_the_loads_run_on_by_hand():
+    """delay_load_off_retract 2 ms/kN, a 10 kN load, delay_off 40 ms, delay_on 0, 20 MPa:
+    retracting Q = 5e-6 sqrt(A1 p_in - F + L) = 5e-6 sqrt(282740) = 2.65867e-3 m3/s, 0.188065 m/s;
+    extending 0.137392 m/s (above). Retract 1 s then rest: the run-on 40 + 20 ms, x = 0.5 -
+    0.188065 * (1.060 - 0.0005). Retract 1 s then extend 1 s at once (a reversal): the old side
+    opens to the return, so the retraction's flow ends after 40 ms without the load's 20 ms, and
+    the extension flows from there for its 1 s: x = 0.5 - 0.188065 * 1.0395 + 0.137392 * 1.000."""
+    from hydrapos.estimation.estimator import EstimatorSettings
+
+    settings = EstimatorSettings(delay_on=0.0, delay_off=0.040, delay_load_off_retract=2e-6)
+    t = np.arange(0, 6000) * 0.0005
+    for cmd, expected in ((np.where(t < 1.0, -1.0, 0.0), 0.5 - 0.188065 * 1.0595),
+                          (np.select([t < 1.0, t < 2.0], [-1.0, 1.0], 0.0), 0.5 - 0.188065 * 1.0395 + 0.137392)):
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.5, load0=10e3, settings=settings)
+        o = est.update(t, cmd, np.full(6000, 20e6), np.zeros(6000))
+        assert o["x"][-1] == pytest.approx(expected, rel=1e-4)
+
+
 def test_stop_delays_identified_at_two_loads_follow_the_load(dn20, calibration):
     """Sensor logs of the working cycle at 18 MPa with no load and with 15 kN: the stop delays
     become lines in the load, a load pushing the rod in shortening the extension's run-on and
     lengthening the retraction's (the physical run-on measured from the sensor moves the same
     way: ``identify_run_on``). On runs under 20 kN that no identification saw (the benchmark's
     partial moves, holds and reversals), the estimator told the load does better with the lines
-    than with the no-load delays: measured 10.0 / 12.3 / 13.4 mm against 15.5 / 18.7 / 20.5 mm
-    at 12 / 25 / 31 MPa (the lines, through 0 and 15 kN, overstate the change at 20 kN)."""
+    than with the no-load delays: measured 4.9 / 7.3 / 7.1 mm against 15.5 / 18.7 / 20.6 mm
+    at 12 / 25 / 31 MPa; 10.0 / 12.3 / 13.4 mm with the lines while they also lengthened the
+    old flow at a reversal (where the simulator's flow ends as soon under load as without)."""
     from hydrapos.experiments.accuracy import MOVES
     from dataclasses import replace
 
@@ -250,7 +269,7 @@ def test_stop_delays_identified_at_two_loads_follow_the_load(dn20, calibration):
         o = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", load0=20e3).update(
             r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
         errors.append(np.abs(o["x"] - r.true["x"]).max())
-    assert errors[0] < 0.8 * errors[1]
+    assert errors[0] < 9e-3 and errors[0] < 0.8 * errors[1]
     with pytest.raises(CalibrationError, match="one load per log"):
         identify_delays(logs, calibration, 0.9, "DN20", loads=[0.0])
 

@@ -185,12 +185,16 @@ def _make_run(observer):
                 if raw != c:
                     # the delays drift with the supply pressure (the hold level before the move), the
                     # stop delays with the load (the estimated one) too: one pushing the rod in stops
-                    # an extension sooner and carries a retraction on
+                    # an extension sooner and carries a retraction on as the hoses unload into the
+                    # closed valve. Not at a reversal, where the old side opens to the return at once:
+                    # there the old flow ends as soon under a load as without (the simulator's
+                    # retraction -> extension at 5.5 and 31.5 MPa, 0 and 20 kN: within 2 ms)
                     dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
+                    at_rest = 1.0 if raw == 0.0 else 0.0
                     on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
-                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load, 0.0)
+                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load * at_rest, 0.0)
                     on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
-                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load, 0.0)
+                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load * at_rest, 0.0)
                     if c == 0.0:
                         if t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw
@@ -205,7 +209,7 @@ def _make_run(observer):
                 if c_new != c:  # a new effective command: a new move (or a hold)
                     if c_new != 0.0 and c == 0.0 and have_hold == 0.0:
                         flag |= NO_HOLD_REFERENCE
-                    if observe and c != 0.0:  # the flow ended with a run-on that changes with the load
+                    if observe and c != 0.0 and raw == 0.0:  # the flow ended with a run-on that changes with the load
                         s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
                     if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
                         post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,

@@ -66,7 +66,9 @@ class EstimatorSettings:
       ``delay_pressure``, as identified from logs at several pressures; ``delay_load_off``,
       ``delay_load_off_retract`` [s/N] let the stop delays change linearly with the load the
       estimator assumes (the observer's estimate, or ``load0``), as identified from logs at
-      several loads: on the presets a load pushing the rod in stops an extension sooner and
+      several loads (where the valve closes to a rest; at a reversal the old side opens to the
+      return at once and its flow ends as soon under a load as without, so there they do not
+      apply): on the presets a load pushing the rod in stops an extension sooner and
       carries a retraction on (at 10 MPa, 0 -> 15 -> 30 kN: extending 124 -> 98 -> 82 ms,
       retracting 55 -> 86 -> 99 ms: concave, so a line through 0 and 15 kN overstates the change
       at 30 kN by about a quarter). The start delays change by 0-25 ms, not the same way at

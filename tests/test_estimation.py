@@ -444,6 +444,50 @@ def test_a_rest_before_any_command_counts_from_its_first_sample():
         assert abs(est.state[0, EK.N_HOLD] - 2800) <= 1
 
 
+def test_the_two_state_update_is_the_kalman_filters_by_matrix():
+    """The observer's update of (load L, hold-level error b) from a move's evidence, written out
+    in scalars in the kernel, against the Kalman filter in matrices: H = (1, h), R = scatter /
+    independent samples + bias², K = P Hᵀ (H P Hᵀ + R)⁻¹, x' = x + K (m − H x), P' = (I − K H) P.
+    With h = 0 and no correlation it is the one-state filter of the load alone; b stays."""
+    from hydrapos.estimation import kernel as EK
+
+    dt, n, s, ss, bias2 = 0.0005, 1000.0, 1000.0 * 12e3, 1000.0 * (12e3 ** 2 + 3e3 ** 2), 2e3 ** 2
+    for h in (-0.8, 0.0, 1.7):  # N per Pa: an extension's, none, a retraction's
+        st = np.zeros(EK.N_STATE)
+        st[EK.LOAD_PRIOR], st[EK.B_HOLD], st[EK.S_SENS] = 5e3, 1.5e3, h
+        st[EK.LOAD_VAR], st[EK.P_LB], st[EK.P_BB] = 15e3 ** 2, -2e6, 2.2e3 ** 2
+        got = EK._posterior(st, n, s, ss, dt, bias2)
+        x, P, H = np.array([5e3, 1.5e3]), np.array([[15e3 ** 2, -2e6], [-2e6, 2.2e3 ** 2]]), np.array([[1.0, h]])
+        m = s / n
+        r = (ss / n - m * m) / (n * dt / EK.T_CORR) + bias2
+        K = P @ H.T / (H @ P @ H.T + r)
+        x_new = x + (K * (m - H @ x)).ravel()
+        P_new = (np.eye(2) - K @ H) @ P
+        assert got == pytest.approx((x_new[0], x_new[1], P_new[0, 0], P_new[0, 1], P_new[1, 1]), rel=1e-9)
+    st[EK.S_SENS], st[EK.P_LB] = 0.0, 0.0  # uncorrelated, no sensitivity: the load alone
+    got = EK._posterior(st, n, s, ss, dt, bias2)
+    gain = 15e3 ** 2 / (15e3 ** 2 + r)
+    assert got == pytest.approx((5e3 + gain * (m - 5e3), 1.5e3, (1 - gain) * 15e3 ** 2, 0.0, 2.2e3 ** 2), rel=1e-12)
+
+
+def test_the_hold_levels_error_is_carried_in_the_share_the_new_samples_left():
+    """The hold level is a plain mean of its first 60000 samples at rest: after a move and a
+    second rest of 800 more samples (from hold_settle on) the first rest's 2000 samples make
+    2000/2800 of it (the product of 1 - 1/n over n = 2001 ... 2800, by hand), and that share of
+    the first level's error carries into the next move."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    rng = np.random.default_rng(9)
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9,
+                          settings=EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True))
+    t = np.arange(6000) * 0.0005
+    cmd = np.r_[np.zeros(2000), np.ones(2000), np.zeros(2000)]
+    est.update(t, cmd, 20e6 + 0.1e6 * rng.standard_normal(6000), np.zeros(6000))
+    assert est.state[0, EK.N_HOLD] == 2800
+    assert est.state[0, EK.HOLD_W] == pytest.approx(2000 / 2800, rel=1e-9)
+
+
 def test_the_load_observer_learns_within_a_short_move(dn20, calibration):
     """A 0.8 s extension under an unknown 20 kN load after a 1 s rest, at 6, 9 and 15 MPa:
     the observer takes an extension's evidence from load_min_time (0.15 s) into the move, so

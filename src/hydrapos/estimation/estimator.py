@@ -88,13 +88,15 @@ class EstimatorSettings:
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's
-      samples (once there are 0.2 s of them) update the load as a Kalman filter would: the
-      prior (no load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within
-      about ±30 kN; then the last move's estimate, its variance grown by ``load_step`` 5 kN
-      per move) against the move's mean, whose variance is its scatter over independent
-      samples plus the supply relation's own error as a load, err·drive/n, err² = rel² +
-      (abs² + s_hold²)/d² with s_hold the standard error of the hold level (from the samples
-      at rest: every drop of the move shares it); rel and abs the fit's own error model where
+      samples (once there are 0.2 s of them) update a Kalman filter of the load and of the
+      error of the hold level the drops are measured from (it moves an extension's load and a
+      retraction's in opposite directions, so moves of both directions tell them apart;
+      docs/estimation.md): the prior (no load, spread ``load_sigma`` 15 kN, an assumption: a
+      support's loads within about ±30 kN; the hold level's error with its standard error from
+      the samples at rest; then the last move's estimate, the load's variance grown by
+      ``load_step`` 5 kN per move) against the move's mean, whose variance is its scatter over
+      independent samples plus the supply relation's own error as a load, err·drive/n, err² =
+      rel² + abs²/d²; rel and abs the fit's own error model where
       it has one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa),
       else ``supply_error`` 1 % and ``supply_drop_error`` 8 kPa (the fit's error at small
       drops). That

@@ -24,8 +24,8 @@ N_PARAM = 46
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
  ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P, D_LVL,
- T_UNSTEADY, HOLD_VAR, HOLD_SE2, P_FAST, N_FAST) = range(41)
-N_STATE = 41
+ T_UNSTEADY, HOLD_VAR, HOLD_SE2, P_FAST, N_FAST, B_HOLD, P_LB, P_BB, HOLD_W, HOLD_SE2_0, S_SENS) = range(47)
+N_STATE = 47
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -41,18 +41,28 @@ LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' fil
 
 
 @njit(cache=True, inline="always")
-def _posterior(prior, var, n, s, ss, dt, bias2):
-    """The load after a move's evidence: ``n`` samples of the load at which the cylinder model
-    and the supply relation agree (sum ``s``, sum of squares ``ss``), their mean weighed
-    against the prior (mean ``prior``, variance ``var``) by the evidence's variance: the
-    scatter over the independent samples (one per T_CORR) plus the supply relation's bias."""
+def _posterior(st, n, s, ss, dt, bias2):
+    """The load and the hold level's error after a move's evidence, as a Kalman filter of two
+    states: the load L and the error b of the hold level (the supply pressure at rest that
+    every drop of the move is measured from). ``n`` samples of the load at which the cylinder
+    model and the supply relation agree (sum ``s``, sum of squares ``ss``) measure L + h·b,
+    h = ∂(that load)/∂b (``S_SENS``: of opposite sign extending and retracting, so moves of
+    both directions from one hold level tell L from b); their mean's variance is the scatter
+    over the independent samples (one per T_CORR) plus the supply relation's own bias. Against
+    the prior (L, b) with covariance (P_LL, P_Lb, P_bb) in the state row ``st``. Returns L, b,
+    P_LL, P_Lb, P_bb."""
+    prior, pll, b0, plb, pbb = st[LOAD_PRIOR], st[LOAD_VAR], st[B_HOLD], st[P_LB], st[P_BB]
     if n * dt < MIN_EVIDENCE:
-        return prior, var
+        return prior, b0, pll, plb, pbb
     m = s / n
+    h = st[S_SENS]
     scatter = max(ss / n - m * m, 0.0) / max(n * dt / T_CORR, 1.0)
-    r = scatter + bias2
-    k = var / (var + r)
-    return prior + k * (m - prior), var * r / (var + r)
+    ph0 = pll + h * plb  # P·Hᵀ, H = (1, h)
+    ph1 = plb + h * pbb
+    k0 = ph0 / (ph0 + h * ph1 + scatter + bias2)
+    k1 = ph1 / (ph0 + h * ph1 + scatter + bias2)
+    y = m - prior - h * b0
+    return prior + k0 * y, b0 + k1 * y, pll - k0 * ph0, plb - k0 * ph1, pbb - k1 * ph1
 
 
 @njit(cache=True, inline="always")
@@ -61,7 +71,7 @@ def _take_back(st, dt):
     it may have seen a stop coming) and returns the load from what it kept."""
     st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
     st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
-    return _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
+    return _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
 
 
 @njit(cache=True, inline="always")
@@ -212,14 +222,25 @@ def _make_run(observer):
                     if observe and c != 0.0 and raw == 0.0:  # the flow ended with a run-on that changes with the load
                         s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
                     if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
-                        post, var = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS], dt,
-                                               st[BIAS2])
+                        post, st[B_HOLD], var, st[P_LB], st[P_BB] = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS],
+                                                                               dt, st[BIAS2])
                         st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
                         if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
                             x = min(max(x + s_move * (post - load), 0.0), stroke)
                         load = post
                         for col in range(ACC_N, BIAS2 + 1):
                             st[col] = 0.0
+                    if observe and c_new != 0.0:
+                        # a move starts from the hold level as it is now: the part of it that is the
+                        # level the last move started from (weight w) keeps that error, the rest is
+                        # new samples, independent: b -> w·b, P_Lb -> w·P_Lb, and P_bb takes the new
+                        # level's variance less what it shares with the old
+                        w = st[HOLD_W]
+                        st[B_HOLD] *= w
+                        st[P_LB] *= w
+                        st[P_BB] = max(w * w * (st[P_BB] - st[HOLD_SE2_0]) + st[HOLD_SE2], 0.0)
+                        st[HOLD_SE2_0] = st[HOLD_SE2]
+                        st[HOLD_W] = 1.0
                     c = c_new
                     t_move = 0.0
                     s_move = 0.0
@@ -248,12 +269,14 @@ def _make_run(observer):
                         delta = pi - p_fast
                         p_fast, n_fast, w, f_fast = _mean_step(pi, p_fast, n_fast, gain_h[i], fvar_h[i])
                         hold_var = (1.0 - w) * (hold_var + w * delta * delta)
-                        p_hold, n_hold, _, f_slow = _mean_step(pi, p_hold, n_hold, gain_s[i], fvar_s[i])
-                        if (p_hold - p_fast) ** 2 > drift * drift * hold_var * (f_fast + f_slow):
+                        p_hold, n_hold, w_slow, f_slow = _mean_step(pi, p_hold, n_hold, gain_s[i], fvar_s[i])
+                        restart = (p_hold - p_fast) ** 2 > drift * drift * hold_var * (f_fast + f_slow)
+                        if restart:
                             p_hold, n_hold, f_slow = p_fast, min(n_fast, 1.0 / f_fast), f_fast  # it moved
                         have_hold = 1.0
                         if observe:
                             st[HOLD_SE2] = hold_var * f_slow
+                            st[HOLD_W] = 0.0 if restart else st[HOLD_W] * (1.0 - w_slow)
                 elif at_stop > 0.0:
                     flag |= AT_A_STOP
                 else:
@@ -322,13 +345,13 @@ def _make_run(observer):
                                 st[ACC_S] += implied
                                 st[ACC_SS] += implied * implied
                                 # relative error of the relation, and its absolute error at small drops
-                                # with the hold level's standard error (the same for the whole move)
-                                rel = (sup_err * sup_err
-                                       + (drop_err * drop_err + st[HOLD_SE2]) / max(d_slow, drop_err) ** 2)
+                                # (the hold level's error is the filter's second state); and how the
+                                # hold level's error moves this sample's load: dq_s/dd = 1/(a + 2bQ)
+                                rel = sup_err * sup_err + drop_err * drop_err / max(d_slow, drop_err) ** 2
                                 b = math.sqrt(rel) * drive / n_exp
                                 st[BIAS2] = b * b
-                                new, _ = _posterior(st[LOAD_PRIOR], st[LOAD_VAR], st[ACC_N], st[ACC_S], st[ACC_SS],
-                                                    dt, st[BIAS2])
+                                st[S_SENS] = -gain / (sup_a + 2.0 * sup_b * q_s)
+                                new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
                                 # what the move has integrated so far was with the old load: correct
                                 # it to the new one, to first order (s_move = dx/dload over the move)
                                 x += s_move * (new - load)

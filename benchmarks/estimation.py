@@ -10,7 +10,8 @@ Prints:
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
   10 ms chunks as the share of one core;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
-  beyond the calibration's, partial strokes, holds and reversals): the stroke error's worst
+  beyond the calibration's, partial strokes, holds and reversals; no load, an unknown 20 kN
+  load, and a load that changes between 0 and 20 kN during the run): the stroke error's worst
   case and 95th percentile over every sample, for operating points with the valve delays
   identified from three sensor logs (10 and 28 MPa, 18 MPa under 15 kN: the stop delays
   follow the estimated load) and without them, for self-calibration alone and for
@@ -21,7 +22,8 @@ Prints:
 Targets (issue 4): >= 5e7 samples/s in batch; streaming 1500 cylinders at 2 kHz in <= 5 % of
 one core; stroke error <= 9 mm at 10-31.5 MPa and <= 18 mm at 5-10 MPa after
 self-calibration alone. The runs are those of ``hydrapos.experiments.accuracy`` (the demo's),
-without load and under a 20 kN load no calibration saw.
+without load, under a 20 kN load no calibration saw, and with a load that changes from 0 to
+20 kN or back at the full extension or at the last full retraction.
 """
 
 from __future__ import annotations
@@ -70,8 +72,14 @@ def measure_accuracy(circuit, cal, tuned, selfcal, sister):
             "self-calibrated, sensor delays": sister}
     makers = accuracy.estimators(circuit, cals, "DN20")
     out = {}
-    for loads, label in (((0.0,), "no load"), ((20e3,), "unknown 20 kN load")):
-        rows = accuracy.stroke_errors(accuracy.evaluation_runs(circuit, loads=loads), makers)
+    sets = {"no load": lambda: accuracy.evaluation_runs(circuit, loads=(0.0,)),
+            "unknown 20 kN load": lambda: accuracy.evaluation_runs(circuit, loads=(20e3,))}
+    for before, after in ((0.0, 20e3), (20e3, 0.0)):
+        for at, where in ((7, "the full extension"), (13, "the last full retraction")):
+            sets[f"load {before / 1e3:g} -> {after / 1e3:g} kN from {where} on"] = (
+                lambda before=before, after=after, at=at: accuracy.load_change_runs(circuit, before, after, at))
+    for label, runs in sets.items():
+        rows = accuracy.stroke_errors(runs(), makers)
         print(f"-- {label}")
         print(accuracy.format_errors(rows))
         out[label] = rows

@@ -448,7 +448,10 @@ def test_the_two_state_update_is_the_kalman_filters_by_matrix():
     """The observer's update of (load L, hold-level error b) from a move's evidence, written out
     in scalars in the kernel, against the Kalman filter in matrices: H = (1, h), R = scatter /
     independent samples + bias², K = P Hᵀ (H P Hᵀ + R)⁻¹, x' = x + K (m − H x), P' = (I − K H) P.
-    With h = 0 and no correlation it is the one-state filter of the load alone; b stays."""
+    With h = 0 and no correlation it is the one-state filter of the load alone; b stays. And where
+    the evidence lies beyond 2 standard deviations of its spread about a prior that earlier moves
+    narrowed, the prior's variance is raised to match the miss (covariance matching); not for the
+    first prior, the assumed spread of loads."""
     from hydrapos.estimation import kernel as EK
 
     dt, n, s, ss, bias2 = 0.0005, 1000.0, 1000.0 * 12e3, 1000.0 * (12e3 ** 2 + 3e3 ** 2), 2e3 ** 2
@@ -456,7 +459,7 @@ def test_the_two_state_update_is_the_kalman_filters_by_matrix():
         st = np.zeros(EK.N_STATE)
         st[EK.LOAD_PRIOR], st[EK.B_HOLD], st[EK.S_SENS] = 5e3, 1.5e3, h
         st[EK.LOAD_VAR], st[EK.P_LB], st[EK.P_BB] = 15e3 ** 2, -2e6, 2.2e3 ** 2
-        got = EK._posterior(st, n, s, ss, dt, bias2)
+        got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
         x, P, H = np.array([5e3, 1.5e3]), np.array([[15e3 ** 2, -2e6], [-2e6, 2.2e3 ** 2]]), np.array([[1.0, h]])
         m = s / n
         r = (ss / n - m * m) / (n * dt / EK.T_CORR) + bias2
@@ -465,9 +468,20 @@ def test_the_two_state_update_is_the_kalman_filters_by_matrix():
         P_new = (np.eye(2) - K @ H) @ P
         assert got == pytest.approx((x_new[0], x_new[1], P_new[0, 0], P_new[0, 1], P_new[1, 1]), rel=1e-9)
     st[EK.S_SENS], st[EK.P_LB] = 0.0, 0.0  # uncorrelated, no sensitivity: the load alone
-    got = EK._posterior(st, n, s, ss, dt, bias2)
+    got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
     gain = 15e3 ** 2 / (15e3 ** 2 + r)
     assert got == pytest.approx((5e3 + gain * (m - 5e3), 1.5e3, (1 - gain) * 15e3 ** 2, 0.0, 2.2e3 ** 2), rel=1e-12)
+    # a prior of 5 +/- 1 kN and evidence of 12 kN, more than 2 standard deviations of the spread
+    # 1 kN² + r away (r about 4.3 kN²): the load has changed; the prior's variance grows to
+    # (12 - 5)² - r, so that the spread matches the miss, and the update follows the evidence
+    st[EK.LOAD_VAR] = 1e3 ** 2
+    assert (m - 5e3) ** 2 > 4 * (1e3 ** 2 + r)
+    unlearnt = EK._posterior(st, n, s, ss, dt, bias2, 1e3 ** 2)  # the first prior itself: no matching
+    assert unlearnt[2] == pytest.approx(1e6 * r / (1e6 + r), rel=1e-12)
+    got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
+    p_ll = (m - 5e3) ** 2 - r
+    gain = p_ll / (p_ll + r)
+    assert got == pytest.approx((5e3 + gain * (m - 5e3), 1.5e3, (1 - gain) * p_ll, 0.0, 2.2e3 ** 2), rel=1e-12)
 
 
 def test_the_hold_levels_error_is_carried_in_the_share_the_new_samples_left():
@@ -581,3 +595,19 @@ def test_the_power_forms_series_matches_the_power(n, d0, u):
         assert inv_anchor == 1.0 / d0  # the anchor kept
     elif abs(u) > 0.101:
         assert (inv_anchor, p_anchor) == (1.0 / drive, p)  # beyond 10 %: exact, and the new anchor
+
+
+def test_load_change_runs_switch_the_load_at_the_given_move(dn20):
+    """The benchmark's runs with a changing load: the simulator's external force is the first
+    load up to the command of move ``at`` of the schedule and the second from there on, in every
+    run of both bands (one per pressure)."""
+    from hydrapos.experiments import accuracy
+
+    runs = accuracy.load_change_runs(dn20, 0.0, 20e3, at=13)
+    assert {band: len(rr) for band, rr in runs.items()} == {band: len(p) for band, (p, _) in accuracy.BANDS.items()}
+    for rr in runs.values():
+        for r in rr:
+            f, cmd = r.true["f_ext"], r.valve_cmd
+            i = int(np.argmax(f != 0.0))  # the load's one change: where move 13, the last retraction, begins
+            assert np.all(f[:i] == 0.0) and np.all(f[i:] == 20e3)
+            assert cmd[i - 1] == 0 and np.all(cmd[i:] == -1)

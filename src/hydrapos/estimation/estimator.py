@@ -94,7 +94,9 @@ class EstimatorSettings:
       docs/estimation.md): the prior (no load, spread ``load_sigma`` 15 kN, an assumption: a
       support's loads within about ±30 kN; the hold level's error with its standard error from
       the samples at rest; then the last move's estimate, the load's variance grown by
-      ``load_step`` 5 kN per move) against the move's mean, whose variance is its scatter over
+      ``load_step`` 2 kN per move, and by as much more as a move's evidence needs where it lies
+      beyond 2 standard deviations of its spread about that prior: the load has changed) against
+      the move's mean, whose variance is its scatter over
       independent samples plus the supply relation's own error as a load, err·drive/n, err² =
       rel² + abs²/d²; rel and abs the fit's own error model where
       it has one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa),
@@ -141,7 +143,7 @@ class EstimatorSettings:
     supply_a: float = 0.0  # the supply relation d = a·Q + b·Q·|Q| (calibration.supply); 0, 0: no observer
     supply_b: float = 0.0
     observe_load: bool = False
-    load_step: float = 5e3
+    load_step: float = 2e3
     load_max: float = 300e3
     load_fraction: float = 0.6
     load_min_time: float = 0.15

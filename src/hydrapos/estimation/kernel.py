@@ -37,11 +37,12 @@ T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independ
 MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its scatter is known)
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
 TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
+MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond which the load has changed
 LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
 
 
 @njit(cache=True, inline="always")
-def _posterior(st, n, s, ss, dt, bias2):
+def _posterior(st, n, s, ss, dt, bias2, var0):
     """The load and the hold level's error after a move's evidence, as a Kalman filter of two
     states: the load L and the error b of the hold level (the supply pressure at rest that
     every drop of the move is measured from). ``n`` samples of the load at which the cylinder
@@ -49,29 +50,36 @@ def _posterior(st, n, s, ss, dt, bias2):
     h = ∂(that load)/∂b (``S_SENS``: of opposite sign extending and retracting, so moves of
     both directions from one hold level tell L from b); their mean's variance is the scatter
     over the independent samples (one per T_CORR) plus the supply relation's own bias. Against
-    the prior (L, b) with covariance (P_LL, P_Lb, P_bb) in the state row ``st``. Returns L, b,
-    P_LL, P_Lb, P_bb."""
+    the prior (L, b) with covariance (P_LL, P_Lb, P_bb) in the state row ``st``. Where the mean
+    lies beyond MATCH standard deviations of its predicted spread about a prior that earlier
+    moves have narrowed (P_LL below the first prior's ``var0``), the load has changed by more
+    than the prior allows: P_LL grows by the excess, to make the two consistent (covariance
+    matching, an adaptive Kalman filter's rule; the first prior is the spread of loads assumed,
+    not an estimate that can go stale). Returns L, b, P_LL, P_Lb, P_bb."""
     prior, pll, b0, plb, pbb = st[LOAD_PRIOR], st[LOAD_VAR], st[B_HOLD], st[P_LB], st[P_BB]
     if n * dt < MIN_EVIDENCE:
         return prior, b0, pll, plb, pbb
     m = s / n
     h = st[S_SENS]
     scatter = max(ss / n - m * m, 0.0) / max(n * dt / T_CORR, 1.0)
+    y = m - prior - h * b0
+    spread = pll + 2.0 * h * plb + h * h * pbb + scatter + bias2
+    if pll < var0 and y * y > MATCH * MATCH * spread:
+        pll += y * y - spread
     ph0 = pll + h * plb  # P·Hᵀ, H = (1, h)
     ph1 = plb + h * pbb
     k0 = ph0 / (ph0 + h * ph1 + scatter + bias2)
     k1 = ph1 / (ph0 + h * ph1 + scatter + bias2)
-    y = m - prior - h * b0
     return prior + k0 * y, b0 + k1 * y, pll - k0 * ph0, plb - k0 * ph1, pbb - k1 * ph1
 
 
 @njit(cache=True, inline="always")
-def _take_back(st, dt):
+def _take_back(st, dt, var0):
     """The load observer forgets what it learnt since its last kept snapshot (0.1-0.2 s ago:
     it may have seen a stop coming) and returns the load from what it kept."""
     st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
     st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
-    return _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
+    return _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2], var0)[0]
 
 
 @njit(cache=True, inline="always")
@@ -167,6 +175,7 @@ def _make_run(observer):
             sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
+            var0 = load_sig * load_sig
             observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
             st = state[j]
             x, sig, t_last, c, p_hold, p_filt = st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT]
@@ -176,7 +185,7 @@ def _make_run(observer):
             load, t_snap, n_hold = st[LOAD], st[T_SNAP], st[N_HOLD]
             p_fast, n_fast, hold_var, drift = st[P_FAST], st[N_FAST], st[HOLD_VAR], pr[HOLD_DRIFT]
             if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
-                st[LOAD_VAR] = load_sig * load_sig
+                st[LOAD_VAR] = var0
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
             for i in range(m):
@@ -223,7 +232,7 @@ def _make_run(observer):
                         s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
                     if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
                         post, st[B_HOLD], var, st[P_LB], st[P_BB] = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS],
-                                                                               dt, st[BIAS2])
+                                                                               dt, st[BIAS2], var0)
                         st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
                         if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
                             x = min(max(x + s_move * (post - load), 0.0), stroke)
@@ -316,7 +325,7 @@ def _make_run(observer):
                             if observe and not steady and st[ACC_N] > st[OK_N]:
                                 # what was learnt in the last 0.1-0.2 s may have seen a stop coming
                                 # (the drop falls only after the pressures surge): take it back
-                                new = _take_back(st, dt)
+                                new = _take_back(st, dt, var0)
                                 t_snap = 0.0
                                 x += s_move * (new - load)
                                 load = new
@@ -351,7 +360,7 @@ def _make_run(observer):
                                 b = math.sqrt(rel) * drive / n_exp
                                 st[BIAS2] = b * b
                                 st[S_SENS] = -gain / (sup_a + 2.0 * sup_b * q_s)
-                                new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2])[0]
+                                new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2], var0)[0]
                                 # what the move has integrated so far was with the old load: correct
                                 # it to the new one, to first order (s_move = dx/dload over the move)
                                 x += s_move * (new - load)
@@ -371,7 +380,7 @@ def _make_run(observer):
                                     flag |= STOP_DETECTED
                                     q = 0.0
                                     if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
-                                        load = _take_back(st, dt)
+                                        load = _take_back(st, dt, var0)
                                         t_snap = 0.0
                                 else:  # far from the stop: a stall, or a false alarm; say so, keep going
                                     flag |= STALLED

@@ -54,6 +54,21 @@ def evaluation_runs(circuit: Circuit, loads=(0.0,), seed: int = 100) -> dict[str
     return out
 
 
+def load_change_runs(circuit: Circuit, before: float, after: float, at: int, seed: int = 900) -> dict[str, list]:
+    """Per band, one run per pressure whose load [N] changes from ``before`` to ``after`` at move
+    ``at`` of :data:`MOVES` (7: the full extension, with partial moves after it; 13: the last
+    full retraction, which must learn the new load within itself): what the load observer's
+    carrying of a load from move to move costs when the load does change."""
+    out = {}
+    for band, (pressures, _) in BANDS.items():
+        runs = []
+        for i, p in enumerate(pressures):
+            sched = [replace(s, external_force=before if k < at else after) for k, s in enumerate(MOVES)]
+            runs.append(Plant(circuit, supply_pressure=p, seed=seed + 10 * i + at).run(sched)[0])
+        out[band] = runs
+    return out
+
+
 def estimators(circuit: Circuit, calibrations: dict[str, Calibration], pipe: str) -> dict:
     """Named makers of estimators: each calibration as given (with its delays, without the load
     observer), the same with the load observer where the calibration has a supply relation,

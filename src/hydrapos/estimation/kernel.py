@@ -68,8 +68,8 @@ def _posterior(st, n, s, ss, dt, bias2, var0):
         pll += y * y - spread
     ph0 = pll + h * plb  # P·Hᵀ, H = (1, h)
     ph1 = plb + h * pbb
-    k0 = ph0 / (ph0 + h * ph1 + scatter + bias2)
-    k1 = ph1 / (ph0 + h * ph1 + scatter + bias2)
+    innovation_var = ph0 + h * ph1 + scatter + bias2
+    k0, k1 = ph0 / innovation_var, ph1 / innovation_var
     return prior + k0 * y, b0 + k1 * y, pll - k0 * ph0, plb - k0 * ph1, pbb - k1 * ph1
 
 
@@ -244,10 +244,10 @@ def _make_run(observer):
                         # level the last move started from (weight w) keeps that error, the rest is
                         # new samples, independent: b -> w·b, P_Lb -> w·P_Lb, and P_bb takes the new
                         # level's variance less what it shares with the old
-                        w = st[HOLD_W]
-                        st[B_HOLD] *= w
-                        st[P_LB] *= w
-                        st[P_BB] = max(w * w * (st[P_BB] - st[HOLD_SE2_0]) + st[HOLD_SE2], 0.0)
+                        w_old = st[HOLD_W]
+                        st[B_HOLD] *= w_old
+                        st[P_LB] *= w_old
+                        st[P_BB] = max(w_old * w_old * (st[P_BB] - st[HOLD_SE2_0]) + st[HOLD_SE2], 0.0)
                         st[HOLD_SE2_0] = st[HOLD_SE2]
                         st[HOLD_W] = 1.0
                     c = c_new

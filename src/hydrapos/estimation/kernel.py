@@ -209,11 +209,11 @@ def _make_run(observer):
                     # there the old flow ends as soon under a load as without (the simulator's
                     # retraction -> extension at 5.5 and 31.5 MPa, 0 and 20 kN: within 2 ms)
                     dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
-                    at_rest = 1.0 if raw == 0.0 else 0.0
+                    load_at_rest = load if raw == 0.0 else 0.0
                     on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
-                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load * at_rest, 0.0)
+                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
                     on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
-                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load * at_rest, 0.0)
+                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if c == 0.0:
                         if t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw

@@ -18,6 +18,7 @@ from hydrapos.params import Circuit
 from hydrapos.physics.series import series_k
 from hydrapos.physics.steady import k_extension, k_retraction
 from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.result import SimResult
 
 MOVES = [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), Step(-1, 0.9), Step(0, 0.5),
          Step(1, 12.0, True), Step(1, 0.3), Step(0, 0.5), Step(-1, 1.2), Step(1, 0.6), Step(0, 0.4),
@@ -40,18 +41,23 @@ def plain_models(circuit: Circuit) -> tuple[FlowModel, FlowModel]:
     return ext, ret
 
 
+def _by_band(runs_at) -> dict[str, list]:
+    """Per band, the runs ``runs_at(i, p)`` gives for each of its pressures ``p`` (index ``i``)."""
+    return {band: [r for i, p in enumerate(pressures) for r in runs_at(i, p)]
+            for band, (pressures, _) in BANDS.items()}
+
+
+def _run(circuit: Circuit, p: float, seed: int, loads) -> SimResult:
+    """One run of :data:`MOVES` at supply pressure ``p`` [Pa], move k under ``loads[k]`` [N]."""
+    return Plant(circuit, supply_pressure=p, seed=seed).run([replace(s, external_force=f)
+                                                             for s, f in zip(MOVES, loads)])[0]
+
+
 def evaluation_runs(circuit: Circuit, loads=(0.0,), seed: int = 100) -> dict[str, list]:
     """Per band, the evaluation runs (one per pressure and load; loads [N] unknown to the
     calibration, + pushes the rod in)."""
-    out = {}
-    for band, (pressures, _) in BANDS.items():
-        runs = []
-        for i, p in enumerate(pressures):
-            for j, load in enumerate(loads):
-                sched = [replace(s, external_force=load) for s in MOVES]
-                runs.append(Plant(circuit, supply_pressure=p, seed=seed + 10 * i + j).run(sched)[0])
-        out[band] = runs
-    return out
+    return _by_band(lambda i, p: [_run(circuit, p, seed + 10 * i + j, [load] * len(MOVES))
+                                  for j, load in enumerate(loads)])
 
 
 def load_change_runs(circuit: Circuit, before: float, after: float, at: int, seed: int = 900) -> dict[str, list]:
@@ -59,14 +65,8 @@ def load_change_runs(circuit: Circuit, before: float, after: float, at: int, see
     ``at`` of :data:`MOVES` (7: the full extension, with partial moves after it; 13: the last
     full retraction, which must learn the new load within itself): what the load observer's
     carrying of a load from move to move costs when the load does change."""
-    out = {}
-    for band, (pressures, _) in BANDS.items():
-        runs = []
-        for i, p in enumerate(pressures):
-            sched = [replace(s, external_force=before if k < at else after) for k, s in enumerate(MOVES)]
-            runs.append(Plant(circuit, supply_pressure=p, seed=seed + 10 * i + at).run(sched)[0])
-        out[band] = runs
-    return out
+    loads = [before if k < at else after for k in range(len(MOVES))]
+    return _by_band(lambda i, p: [_run(circuit, p, seed + 10 * i + at, loads)])
 
 
 def estimators(circuit: Circuit, calibrations: dict[str, Calibration], pipe: str) -> dict:

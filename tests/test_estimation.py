@@ -49,7 +49,9 @@ def test_streaming_in_chunks_equals_one_batch(dn20, calibration):
     args = (r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
     whole = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20").update(*args)
     est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20")
-    parts = [est.update(*(a[k:k + 777] for a in args)) for k in range(0, len(r.time), 777)]
+    # 777 and 100 samples: a long chunk is run in stretches of TIME_CHUNK (256), a short one whole
+    cuts = np.cumsum([0] + [777, 100] * (len(r.time) // 877 + 1))
+    parts = [est.update(*(a[k:k1] for a in args)) for k, k1 in zip(cuts[:-1], cuts[1:]) if k < len(r.time)]
     for key in ("x", "sigma", "flow", "flags"):
         np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), whole[key])
 
@@ -82,6 +84,8 @@ def test_one_row_per_cylinder_gives_the_same_estimate(dn20, calibration):
     for key in ("x", "sigma", "flow", "load", "flags"):
         assert by_cylinder[key].shape == (2, m)
         np.testing.assert_array_equal(by_cylinder[key], by_time[key].T)
+    with pytest.raises(HydraposError, match=r"p_in: expected shape \(10, 2\) \(samples, cylinders\), got \(2, 10\)"):
+        est.update(runs[0].time[m:m + 10], rows[0][:, :10].T, rows[1][:, :10], rows[2][:, :10].T)
     with pytest.raises(HydraposError, match=r"p_in: expected shape \(2, 10\)"):
         est.update_by_cylinder(runs[0].time[m:m + 10], rows[0][:, :10], rows[1][:, :9], rows[2][:, :10])
 
@@ -127,6 +131,36 @@ def test_time_must_increase():
     est.update([0.0, 0.0005], [0, 0], [20e6, 20e6], [0, 0])
     with pytest.raises(HydraposError, match=r"sample 3 \(counting from 0\): time 0.0005 s does not follow 0.001 s"):
         est.update([0.001, 0.0005], [0, 0], [20e6, 20e6], [0, 0])
+
+
+def test_a_late_time_error_in_a_long_chunk_changes_nothing():
+    """``update`` runs a long chunk in stretches of ``TIME_CHUNK`` samples; time is checked
+    whole first, so a bad time far into the chunk leaves the estimator as it was."""
+    from hydrapos.estimation import kernel as EK
+
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=2)
+    m = 3 * EK.TIME_CHUNK + 5
+    t = np.arange(m) * 0.0005
+    t[700] = t[699]
+    before = est.state.copy()
+    with pytest.raises(HydraposError, match=r"sample 700 \(counting from 0\): time 0.3495 s does not follow"):
+        est.update(t, np.ones((m, 2)), np.full((m, 2), 20e6), np.zeros((m, 2)))
+    np.testing.assert_array_equal(est.state, before)
+    assert est.samples_seen == 0
+
+
+@settings(max_examples=30, deadline=None)
+@given(m=st.integers(1, 600), n=st.integers(1, 70), k=st.integers(0, 300), dtype=st.sampled_from([float, np.int64]))
+def test_time_major_readings_are_rearranged_exactly(m, n, k, dtype):
+    """The tiled rearrangement into the loop's layout is numpy's transpose of the same rows,
+    whatever the shape against the tile and whatever the readings' number type."""
+    from hydrapos.estimation import kernel as EK
+
+    a = np.arange(m * n, dtype=dtype).reshape(m, n) * 3 - 7
+    k = min(k, m - 1)
+    out = np.empty((n, m - k))
+    EK.cylinder_major(a, k, out)
+    np.testing.assert_array_equal(out, a[k:].T)
 
 
 def test_clamped_to_the_stroke():
@@ -344,7 +378,7 @@ def test_the_loop_without_the_observers_code_is_the_loop_with_it_switched_off(dn
         prm[:, EK.OBSERVE] = 0.0
         prm[list(observing), EK.OBSERVE] = 1.0
         outs = [np.zeros(rows[0].shape) for _ in range(4)] + [np.zeros(rows[0].shape, np.uint8)]
-        assert kernel(r.time, *rows, prm, np.zeros_like(est.state), *outs) == -1
+        assert kernel(r.time, *rows, prm, np.zeros_like(est.state), *outs, 0) == -1
         results[name] = outs
     for a, b in zip(results["plain"], results["observed"]):
         np.testing.assert_array_equal(a, b)

@@ -173,6 +173,17 @@ SETTING_COLUMNS = {
 }
 
 
+def _time_major(a, m, n, name) -> np.ndarray:
+    """Readings (M, N), or (M,) for one cylinder, as a 2-D array (M, N) of numbers, not copied."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "biuf":
+        a = a.astype(float)
+    if not (a.shape == (m, n) or (n == 1 and a.shape == (m,))):
+        raise HydraposError(f"{name}: expected shape ({m}, {n}) (samples, cylinders){' or (M,)' if n == 1 else ''}, "
+                            f"got {a.shape}")
+    return a.reshape(m, n)
+
+
 class StrokeEstimator:
     """Streaming stroke estimator for N cylinders (arrays of shape (N,)).
 
@@ -256,41 +267,62 @@ class StrokeEstimator:
         + pushes the rod in) and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
         Non-increasing time is an error naming the sample.
         """
-        m = len(time)
-
-        def by_cylinder(a):  # (M,) or (M, N) -> contiguous (N, M), the kernel's layout
-            return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(m, -1).T)
-
-        out = self._run(time, by_cylinder(valve_cmd), by_cylinder(p_in), by_cylinder(p_out))
-        one = np.ndim(p_in) == 1
-        return {k: v[0] if one else v.T for k, v in out.items()}
+        time = np.ascontiguousarray(time, dtype=float)
+        m, n = len(time), self.n
+        readings = [_time_major(valve_cmd, m, n, "valve_cmd"), _time_major(p_in, m, n, "p_in"),
+                    _time_major(p_out, m, n, "p_out")]
+        out = self._outputs((n, m))
+        if m <= EK.TIME_CHUNK:  # a stream's chunk: small enough for numpy's copy, and fewer calls
+            self._run(time, *[np.ascontiguousarray(a.T, dtype=float) for a in readings], out)
+        else:
+            self._check_time(time)  # whole, before the first stretch changes the state
+            for k in range(0, m, EK.TIME_CHUNK):
+                c = min(EK.TIME_CHUNK, m - k)
+                bufs = [np.empty((n, c)) for _ in readings]
+                for a, buf in zip(readings, bufs):
+                    EK.cylinder_major(a, k, buf)
+                self._run(time[k:k + c], *bufs, out, k)
+        # the loop's (N, M) outputs as the readings came, (M,) or (M, N)
+        return {key: v[0] for key, v in out.items()} if np.ndim(p_in) == 1 else {key: v.T for key, v in out.items()}
 
     def update_by_cylinder(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
         """As :meth:`update`, for arrays (N, M): one row per cylinder, as a face's log grouped by
         cylinder comes. The kernel's own layout, so nothing is rearranged: the fast way through
         whole logs. Returns (N, M) arrays."""
+        time = np.ascontiguousarray(time, dtype=float)
         arrays = [np.ascontiguousarray(a, dtype=float) for a in (valve_cmd, p_in, p_out)]
         for name, a in zip(("valve_cmd", "p_in", "p_out"), arrays):
             if a.shape != (self.n, len(time)):
                 raise HydraposError(f"{name}: expected shape ({self.n}, {len(time)}) (cylinders, samples), got "
                                     f"{a.shape}")
-        return self._run(time, *arrays)
-
-    def _run(self, time, cmd, pin, pout) -> dict[str, np.ndarray]:
-        time = np.ascontiguousarray(time, dtype=float)
-        if pin.shape[0] != self.n or cmd.shape[0] != self.n or pout.shape[0] != self.n:
-            raise HydraposError(f"expected samples for {self.n} cylinders, got {pin.shape[0]}")
-        out = {name: np.empty(pin.shape) for name in ("x", "sigma", "flow", "load")}
-        out["flags"] = np.empty(pin.shape, dtype=np.uint8)
-        before = self.state[0, EK.T_LAST]
-        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
-                     out["flags"])
-        if bad >= 0:
-            prev = time[bad - 1] if bad > 0 else before
-            raise HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not "
-                                f"follow {prev:g} s; time must strictly increase")
-        self.samples_seen += len(time)
+        out = self._outputs(arrays[0].shape)
+        self._run(time, *arrays, out)
         return out
+
+    @staticmethod
+    def _outputs(shape) -> dict[str, np.ndarray]:
+        out = {name: np.empty(shape) for name in ("x", "sigma", "flow", "load")}
+        out["flags"] = np.empty(shape, dtype=np.uint8)
+        return out
+
+    def _time_error(self, time, bad):
+        prev = time[bad - 1] if bad > 0 else self.state[0, EK.T_LAST]
+        return HydraposError(f"sample {self.samples_seen + bad} (counting from 0): time {time[bad]:g} s does not "
+                             f"follow {prev:g} s; time must strictly increase")
+
+    def _check_time(self, time):
+        steps = np.diff(time, prepend=self.state[0, EK.T_LAST] if self.state[0, EK.HAVE_T] > 0.0 else -np.inf)
+        bad = np.flatnonzero(~(steps > 0.0))  # a NaN time fails too
+        if len(bad):
+            raise self._time_error(time, bad[0])
+
+    def _run(self, time, cmd, pin, pout, out, at=0):
+        """The loop over one stretch of samples (N, c), into ``out``'s arrays (N, M) from column ``at``."""
+        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
+                     out["flags"], at)
+        if bad >= 0:
+            raise self._time_error(time, bad)
+        self.samples_seen += len(time)
 
     @property
     def x(self) -> np.ndarray:

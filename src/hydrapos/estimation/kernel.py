@@ -132,7 +132,7 @@ def _make_run(observer):
     (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces)."""
 
     @njit(cache=True, error_model="numpy")
-    def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
+    def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at):
         n, m = cmd.shape
         if n == 0 or m == 0:
             return -1
@@ -403,11 +403,11 @@ def _make_run(observer):
                         x = min(max(x, 0.0), stroke)
                 if not good:
                     flag |= BAD_SAMPLE
-                x_out[j, i] = x
-                sig_out[j, i] = min(sig, stroke)
-                q_out[j, i] = q
-                load_out[j, i] = load
-                flags_out[j, i] = flag
+                x_out[j, at + i] = x
+                sig_out[j, at + i] = min(sig, stroke)
+                q_out[j, at + i] = q
+                load_out[j, at + i] = load
+                flags_out[j, at + i] = flag
             st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
             st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
             st[HAVE_T], st[HAVE_HOLD], st[T_BELOW] = have_t, have_hold, t_below
@@ -424,6 +424,25 @@ def _make_run(observer):
 _run_plain, _run_observed = _make_run(False), _make_run(True)
 
 
+TIME_CHUNK = 256  # samples of time-major readings rearranged at a time (3 x N x 256 doubles stay in cache)
+TILE = 32  # the rearrangement's tile, samples x cylinders
+
+
+@njit(cache=True)
+def cylinder_major(a, k, out):
+    """``out[j, i] = a[k + i, j]``: samples k, k+1, ... of time-major readings (M, N), as a stream
+    comes, into the loop's cylinder-major layout (N, c), tile by tile so that each tile's rows and
+    columns stay in cache (numpy's copy of a transpose walks one of them a page apart per element:
+    the whole (M, N) -> (N, M) copy took more than half of ``update``'s time on a face's batch)."""
+    n, c = out.shape
+    for i0 in range(0, c, TILE):
+        i1 = min(i0 + TILE, c)
+        for j0 in range(0, n, TILE):
+            for j in range(j0, min(j0 + TILE, n)):
+                for i in range(i0, i1):
+                    out[j, i] = a[k + i, j]
+
+
 @njit(cache=True)
 def _observes(prm):
     """Whether any cylinder has the load observer on (a supply relation and ``OBSERVE``): a
@@ -435,10 +454,11 @@ def _observes(prm):
     return False
 
 
-def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out):
+def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at=0):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
-    time does not increase. Arrays are cylinder-major, (N, M): each cylinder runs through its
+    time does not increase. Arrays are cylinder-major, (N, M), the outputs written from their
+    column ``at`` on (a stretch of a longer record): each cylinder runs through its
     contiguous row with its state in locals; the loop with the observer's code only where a
     cylinder has the observer on (a supply relation and ``OBSERVE``)."""
     kernel = _run_observed if _observes(prm) else _run_plain
-    return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out)
+    return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at)

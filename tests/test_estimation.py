@@ -478,44 +478,112 @@ def test_a_rest_before_any_command_counts_from_its_first_sample():
         assert abs(est.state[0, EK.N_HOLD] - 2800) <= 1
 
 
-def test_the_two_state_update_is_the_kalman_filters_by_matrix():
-    """The observer's update of (load L, hold-level error b) from a move's evidence, written out
-    in scalars in the kernel, against the Kalman filter in matrices: H = (1, h), R = scatter /
-    independent samples + bias², K = P Hᵀ (H P Hᵀ + R)⁻¹, x' = x + K (m − H x), P' = (I − K H) P.
-    With h = 0 and no correlation it is the one-state filter of the load alone; b stays. And where
-    the evidence lies beyond 2 standard deviations of its spread about a prior that earlier moves
-    narrowed, the prior's variance is raised to match the miss (covariance matching); not for the
-    first prior, the assumed spread of loads."""
+def _filter_state(x, P, H):
     from hydrapos.estimation import kernel as EK
 
-    dt, n, s, ss, bias2 = 0.0005, 1000.0, 1000.0 * 12e3, 1000.0 * (12e3 ** 2 + 3e3 ** 2), 2e3 ** 2
-    for h in (-0.8, 0.0, 1.7):  # N per Pa: an extension's, none, a retraction's
-        st = np.zeros(EK.N_STATE)
-        st[EK.LOAD_PRIOR], st[EK.B_HOLD], st[EK.S_SENS] = 5e3, 1.5e3, h
-        st[EK.LOAD_VAR], st[EK.P_LB], st[EK.P_BB] = 15e3 ** 2, -2e6, 2.2e3 ** 2
-        got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
-        x, P, H = np.array([5e3, 1.5e3]), np.array([[15e3 ** 2, -2e6], [-2e6, 2.2e3 ** 2]]), np.array([[1.0, h]])
-        m = s / n
-        r = (ss / n - m * m) / (n * dt / EK.T_CORR) + bias2
-        K = P @ H.T / (H @ P @ H.T + r)
-        x_new = x + (K * (m - H @ x)).ravel()
-        P_new = (np.eye(2) - K @ H) @ P
-        assert got == pytest.approx((x_new[0], x_new[1], P_new[0, 0], P_new[0, 1], P_new[1, 1]), rel=1e-9)
-    st[EK.S_SENS], st[EK.P_LB] = 0.0, 0.0  # uncorrelated, no sensitivity: the load alone
-    got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
+    st = np.zeros(EK.N_STATE)
+    st[EK.KM:EK.KM + 4], st[EK.KP:EK.KP + 16], st[EK.KH:EK.KH + 4] = x, np.asarray(P).ravel(), H
+    return st
+
+
+def test_the_four_state_update_is_the_kalman_filters_by_matrix():
+    """The observer's update of (load L, hold-level error b, the supply relation's error
+    extending e and retracting e') from a move's evidence, written out in scalars in the kernel,
+    against the Kalman filter in matrices: R = scatter / independent samples, K = P Hᵀ (H P Hᵀ +
+    R)⁻¹, x' = x + K (m − H x), P' = (I − K H) P. With no sensitivity to b and the relation and no
+    correlation it is the one-state filter of the load alone. And where the evidence lies beyond
+    2 standard deviations of its spread about a prior that earlier moves narrowed, the load's
+    variance is raised to match the miss (covariance matching); not for the first prior, the
+    assumed spread of loads."""
+    from hydrapos.estimation import kernel as EK
+
+    dt, n, s, ss = 0.0005, 1000.0, 1000.0 * 12e3, 1000.0 * (12e3 ** 2 + 3e3 ** 2)
+    m = s / n
+    r = (ss / n - m * m) / (n * dt / EK.T_CORR)
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal((4, 4)) * np.array([[6e3], [900.0], [0.7], [0.7]])
+    P = a @ a.T + np.diag([1e6, 1e4, 0.1, 0.1])  # correlated, positive definite
+    x = np.array([5e3, 1.5e3, 0.3, -0.2])
+    for H in ((1.0, -0.8, -2.5e3, 0.0), (1.0, 1.7, 0.0, 6e3), (1.0, 0.0, 0.0, 0.0)):  # extending, retracting
+        H = np.array(H)
+        st = _filter_state(x, P, H)
+        K = P @ H / (H @ P @ H + r)
+        x_new, P_new = x + K * (m - H @ x), (np.eye(4) - np.outer(K, H)) @ P
+        assert EK._posterior(st, n, s, ss, dt, 15e3 ** 2, False) == pytest.approx(x_new[0], rel=1e-9)
+        np.testing.assert_array_equal(st, _filter_state(x, P, H))  # without keep nothing is written
+        EK._posterior(st, n, s, ss, dt, 15e3 ** 2, True)
+        np.testing.assert_allclose(st[EK.KM:EK.KM + 4], x_new, rtol=1e-9)
+        np.testing.assert_allclose(st[EK.KP:EK.KP + 16].reshape(4, 4), P_new, rtol=1e-7, atol=1e-9 * np.abs(P).max())
+    diag = np.diag([15e3 ** 2, 2.2e3 ** 2, 1.0, 1.0])  # uncorrelated, no sensitivity: the load alone
+    st = _filter_state(x, diag, (1.0, 0.0, 0.0, 0.0))
     gain = 15e3 ** 2 / (15e3 ** 2 + r)
-    assert got == pytest.approx((5e3 + gain * (m - 5e3), 1.5e3, (1 - gain) * 15e3 ** 2, 0.0, 2.2e3 ** 2), rel=1e-12)
+    assert EK._posterior(st, n, s, ss, dt, 15e3 ** 2, True) == pytest.approx(5e3 + gain * (m - 5e3), rel=1e-12)
+    assert st[EK.LOAD_VAR] == pytest.approx((1 - gain) * 15e3 ** 2, rel=1e-12)
+    np.testing.assert_array_equal(st[EK.KM + 1:EK.KM + 4], x[1:])
     # a prior of 5 +/- 1 kN and evidence of 12 kN, more than 2 standard deviations of the spread
-    # 1 kN² + r away (r about 4.3 kN²): the load has changed; the prior's variance grows to
-    # (12 - 5)² - r, so that the spread matches the miss, and the update follows the evidence
-    st[EK.LOAD_VAR] = 1e3 ** 2
+    # 1 kN² + r away (r 4.5 kN²): the load has changed; its variance grows to (12 - 5)² - r, so
+    # that the spread matches the miss, and the update follows the evidence
+    narrow = np.diag([1e3 ** 2, 2.2e3 ** 2, 1.0, 1.0])
     assert (m - 5e3) ** 2 > 4 * (1e3 ** 2 + r)
-    unlearnt = EK._posterior(st, n, s, ss, dt, bias2, 1e3 ** 2)  # the first prior itself: no matching
-    assert unlearnt[2] == pytest.approx(1e6 * r / (1e6 + r), rel=1e-12)
-    got = EK._posterior(st, n, s, ss, dt, bias2, 15e3 ** 2)
+    st = _filter_state(x, narrow, (1.0, 0.0, 0.0, 0.0))
+    EK._posterior(st, n, s, ss, dt, 1e3 ** 2, True)  # the first prior itself: no matching
+    assert st[EK.LOAD_VAR] == pytest.approx(1e6 * r / (1e6 + r), rel=1e-12)
+    st = _filter_state(x, narrow, (1.0, 0.0, 0.0, 0.0))
     p_ll = (m - 5e3) ** 2 - r
     gain = p_ll / (p_ll + r)
-    assert got == pytest.approx((5e3 + gain * (m - 5e3), 1.5e3, (1 - gain) * p_ll, 0.0, 2.2e3 ** 2), rel=1e-12)
+    assert EK._posterior(st, n, s, ss, dt, 15e3 ** 2, True) == pytest.approx(5e3 + gain * (m - 5e3), rel=1e-12)
+    assert st[EK.LOAD_VAR] == pytest.approx((1 - gain) * p_ll, rel=1e-12)
+
+
+def test_the_supply_relations_error_is_learnt_per_direction_and_a_load_change_shows_against_it():
+    """Moves under 20 kN whose extensions read the load right and whose retractions read it
+    12 kN high (the supply relation's error there, 1.5 of its standard errors of 8 kN): as
+    shared errors per direction (not each move's own) the filter puts the 12 kN on the
+    retraction's relation error and the load within 1.5 kN of 20 (errors of the same sizes
+    drawn anew for each move leave it at 22.4 kN). Then the load goes: the next retraction reads
+    12 kN, 20 below what the learnt error predicts, and the load follows it down to within 5 kN
+    of 0 (with errors drawn anew for each move: 20.8 kN, the miss inside their spread)."""
+    from hydrapos.estimation import kernel as EK
+
+    var0, dt, n = 15e3 ** 2, 0.0005, 2000.0  # 1 s moves, scatter 1 kN over 7 independent samples
+    st = _filter_state(np.zeros(4), np.diag([var0, 0.0, 1.0, 1.0]), (1.0, 0.0, 0.0, 0.0))
+
+    def move(reading, h_relation, direction):
+        st[EK.KH + 2:EK.KH + 4] = (h_relation, 0.0) if direction > 0 else (0.0, h_relation)
+        load = EK._posterior(st, n, n * reading, n * (reading ** 2 + 1e3 ** 2), dt, var0, True)
+        st[EK.LOAD_VAR] += 2e3 ** 2  # the load's step per move
+        return load
+
+    for _ in range(6):
+        move(20e3, -3e3, 1)  # extending: the relation's error is 3 kN as a load, here 0
+        move(32e3, 8e3, -1)  # retracting: 8 kN per standard error, here +1.5
+    assert abs(st[EK.LOAD_PRIOR] - 20e3) < 1.5e3
+    assert st[EK.E_RET] == pytest.approx(1.5, abs=0.4)
+    assert move(12e3, 8e3, -1) < 5e3
+
+
+def test_the_supply_relations_error_is_forgotten_as_the_supply_moves():
+    """What the moves showed of the supply relation's error holds at the supply pressure it was
+    learnt at: a move that starts from a hold level Δ away keeps ρ = exp(−Δ / 3 MPa) of it
+    (mean and covariances × ρ, variance ρ²·var + 1 − ρ², in its standard errors): about exp(−1)
+    here, the supply having moved from 20 to 23 MPa."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9,
+                          settings=EstimatorSettings(supply_a=1e8, supply_b=1e10, observe_load=True))
+    t = np.arange(1, 8001) * 0.0005
+    supply = np.r_[np.full(3000, 20e6), np.full(5000, 23e6)]
+    cmd = np.r_[np.zeros(2000), np.ones(1000), np.zeros(5000)]
+    est.update(t, cmd, supply, np.zeros(8000))  # rest at 20 MPa, a move, rest at 23 MPa
+    st = est.state[0]
+    assert st[EK.HOLD_AT_MOVE] == pytest.approx(20e6, rel=1e-12)
+    st[EK.E_EXT], st[EK.KP + 2 * (EK.N_KF + 1)] = 1.5, 0.1
+    est.update(t[-1] + 0.0005 * np.arange(1, 201), np.ones(200), np.full(200, 23e6), np.zeros(200))  # past delay_on
+    rho = np.exp(-abs(st[EK.HOLD_AT_MOVE] - 20e6) / 3e6)
+    assert abs(st[EK.HOLD_AT_MOVE] - 23e6) < 0.2e6  # the short mean still closing in on the new level
+    assert st[EK.E_EXT] == pytest.approx(1.5 * rho, rel=1e-12)
+    assert st[EK.KP + 2 * (EK.N_KF + 1)] == pytest.approx(rho ** 2 * 0.1 + 1 - rho ** 2, rel=1e-12)
 
 
 def test_the_hold_levels_error_is_carried_in_the_share_the_new_samples_left():

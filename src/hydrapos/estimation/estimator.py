@@ -88,20 +88,20 @@ class EstimatorSettings:
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's
-      samples (once there are 0.2 s of them) update a Kalman filter of the load and of the
-      error of the hold level the drops are measured from (it moves an extension's load and a
-      retraction's in opposite directions, so moves of both directions tell them apart;
-      docs/estimation.md): the prior (no load, spread ``load_sigma`` 15 kN, an assumption: a
-      support's loads within about ±30 kN; the hold level's error with its standard error from
-      the samples at rest; then the last move's estimate, the load's variance grown by
-      ``load_step`` 2 kN per move, and by as much more as a move's evidence needs where it lies
-      beyond 2 standard deviations of its spread about that prior: the load has changed) against
-      the move's mean, whose variance is its scatter over
-      independent samples plus the supply relation's own error as a load, err·drive/n, err² =
-      rel² + abs²/d²; rel and abs the fit's own error model where
-      it has one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa),
-      else ``supply_error`` 1 % and ``supply_drop_error`` 8 kPa (the fit's error at small
-      drops). That
+      samples (once there are 0.2 s of them) update a Kalman filter of the load, of the error
+      of the hold level the drops are measured from (it moves an extension's load and a
+      retraction's in opposite directions, so moves of both directions tell them apart) and of
+      the supply relation's error in each direction (one for every move of a direction at a
+      supply pressure, so a changed load shows against it; docs/estimation.md): the prior (no
+      load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within about ±30 kN;
+      the hold level's error with its standard error from the samples at rest; the relation's
+      error with its own, err² = rel² + abs²/d², rel and abs the fit's error model where it has
+      one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa), else
+      ``supply_error`` 1 % and ``supply_drop_error`` 8 kPa (the fit's error at small drops);
+      then the last move's estimate, the load's variance grown by ``load_step`` 2 kN per move,
+      and by as much more as a move's evidence needs where it lies beyond 2 standard
+      deviations of its spread about that prior: the load has changed) against the move's
+      mean, whose own variance is its scatter over independent samples. The relation's
       error is small at 5 MPa and large at 30 MPa, where a load matters less to the flow. The
       part of the move already integrated is corrected to the new load (first order). Bounded
       by ``load_max`` 300 kN;

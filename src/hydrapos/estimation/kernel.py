@@ -22,10 +22,18 @@ from numba import njit
 N_PARAM = 46
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
- CMD_RAW, T_CHANGE, LOAD, LOAD_PRIOR, LOAD_VAR, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
- ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, BIAS2, POW_INV, POW_P, D_LVL,
- T_UNSTEADY, HOLD_VAR, HOLD_SE2, P_FAST, N_FAST, B_HOLD, P_LB, P_BB, HOLD_W, HOLD_SE2_0, S_SENS) = range(47)
-N_STATE = 47
+ CMD_RAW, T_CHANGE, LOAD, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
+ ACC_N, ACC_S, ACC_SS, SNAP_N, SNAP_S, SNAP_SS, OK_N, OK_S, OK_SS, POW_INV, POW_P, D_LVL,
+ T_UNSTEADY, HOLD_VAR, HOLD_SE2, P_FAST, N_FAST, HOLD_W, HOLD_SE2_0, HOLD_AT_MOVE) = range(41)
+# the load observer's Kalman filter (``_posterior``): its states (the load, the hold level's error, the
+# supply relation's error in extending moves and in retracting ones), their covariance (4 x 4, row-major),
+# and the latest sample's sensitivity of the load it implies to each state (H; the load's own is 1)
+N_KF = 4
+KM, KP, KH = 41, 41 + N_KF, 41 + N_KF + N_KF * N_KF
+N_STATE = KH + N_KF
+LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
+LOAD_VAR, P_LB, P_BB = KP, KP + 1, KP + N_KF + 1
+S_SENS = KH + 1
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
 STOP_DETECTED = 2  # the pressure signature of a stop: re-zeroed to the stop
@@ -38,39 +46,61 @@ MIN_EVIDENCE = 0.2  # s of steady samples before a move's evidence counts (its s
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
 TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
 MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond which the load has changed
+RELATION_SPAN = 3e6  # Pa of supply pressure over which the supply relation's error changes (an assumption)
 LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
 
 
 @njit(cache=True, inline="always")
-def _posterior(st, n, s, ss, dt, bias2, var0):
-    """The load and the hold level's error after a move's evidence, as a Kalman filter of two
-    states: the load L and the error b of the hold level (the supply pressure at rest that
-    every drop of the move is measured from). ``n`` samples of the load at which the cylinder
-    model and the supply relation agree (sum ``s``, sum of squares ``ss``) measure L + h·b,
-    h = ∂(that load)/∂b (``S_SENS``: of opposite sign extending and retracting, so moves of
-    both directions from one hold level tell L from b); their mean's variance is the scatter
-    over the independent samples (one per T_CORR) plus the supply relation's own bias. Against
-    the prior (L, b) with covariance (P_LL, P_Lb, P_bb) in the state row ``st``. Where the mean
-    lies beyond MATCH standard deviations of its predicted spread about a prior that earlier
-    moves have narrowed (P_LL below the first prior's ``var0``), the load has changed by more
-    than the prior allows: P_LL grows by the excess, to make the two consistent (covariance
-    matching, an adaptive Kalman filter's rule; the first prior is the spread of loads assumed,
-    not an estimate that can go stale). Returns L, b, P_LL, P_Lb, P_bb."""
-    prior, pll, b0, plb, pbb = st[LOAD_PRIOR], st[LOAD_VAR], st[B_HOLD], st[P_LB], st[P_BB]
+def _posterior(st, n, s, ss, dt, var0, keep):
+    """The load after a move's evidence, as a Kalman filter of four states (means ``KM``,
+    covariance ``KP`` in the state row ``st``): the load L; the error b of the hold level (the
+    supply pressure at rest every drop of the move is measured from); the supply relation's
+    error in extending moves and in retracting ones, each in units of its standard error (prior
+    N(0, 1)). ``n`` samples of the load at which the cylinder model and the supply relation
+    agree (sum ``s``, sum of squares ``ss``) measure H·(L, b, e, e') with H as the latest sample
+    had it (``KH``): 1 for the load; ∂load/∂b, of opposite sign extending and retracting, so
+    moves of both directions from one hold level tell L from b; the size of the relation's
+    error as a load, in this move's direction only. That error is one for every move of a
+    direction at a supply pressure (the relation's bias there, not the move's own), so a move
+    whose load has changed shows against what the earlier moves learnt of it. The mean's own
+    variance is its scatter over the independent samples (one per T_CORR). Where the mean lies
+    beyond MATCH standard deviations of its predicted spread about a prior that earlier moves
+    have narrowed (the load's variance below the first prior's ``var0``), the load has changed
+    by more than the prior allows: its variance grows by the excess, to make the two
+    consistent (covariance matching, an adaptive Kalman filter's rule; the first prior is the
+    spread of loads assumed, not an estimate that can go stale). Returns the load; with
+    ``keep`` the posterior becomes the prior in ``st``."""
     if n * dt < MIN_EVIDENCE:
-        return prior, b0, pll, plb, pbb
+        return st[LOAD_PRIOR]
     m = s / n
-    h = st[S_SENS]
     scatter = max(ss / n - m * m, 0.0) / max(n * dt / T_CORR, 1.0)
-    y = m - prior - h * b0
-    spread = pll + 2.0 * h * plb + h * h * pbb + scatter + bias2
-    if pll < var0 and y * y > MATCH * MATCH * spread:
-        pll += y * y - spread
-    ph0 = pll + h * plb  # P·Hᵀ, H = (1, h)
-    ph1 = plb + h * pbb
-    innovation_var = ph0 + h * ph1 + scatter + bias2
-    k0, k1 = ph0 / innovation_var, ph1 / innovation_var
-    return prior + k0 * y, b0 + k1 * y, pll - k0 * ph0, plb - k0 * ph1, pbb - k1 * ph1
+    y = m
+    ph0 = ph1 = ph2 = ph3 = 0.0  # P·Hᵀ
+    for j in range(N_KF):
+        hj = st[KH + j]
+        y -= hj * st[KM + j]
+        ph0 += st[KP + j] * hj
+        ph1 += st[KP + N_KF + j] * hj
+        ph2 += st[KP + 2 * N_KF + j] * hj
+        ph3 += st[KP + 3 * N_KF + j] * hj
+    hph = ph0 * st[KH] + ph1 * st[KH + 1] + ph2 * st[KH + 2] + ph3 * st[KH + 3]
+    spread = hph + scatter
+    grow = 0.0
+    if st[LOAD_VAR] < var0 and y * y > MATCH * MATCH * spread:
+        grow = y * y - spread  # the load's variance grows by this: H = (1, ...) adds it to P·Hᵀ's first
+        ph0 += grow
+        hph += grow
+    innovation_var = hph + scatter
+    load = st[LOAD_PRIOR] + ph0 / innovation_var * y
+    if keep:
+        st[LOAD_VAR] += grow
+        phs = (ph0, ph1, ph2, ph3)
+        for i in range(N_KF):
+            ki = phs[i] / innovation_var
+            st[KM + i] += ki * y
+            for j in range(N_KF):
+                st[KP + N_KF * i + j] -= ki * phs[j]
+    return load
 
 
 @njit(cache=True, inline="always")
@@ -79,7 +109,19 @@ def _take_back(st, dt, var0):
     it may have seen a stop coming) and returns the load from what it kept."""
     st[ACC_N], st[ACC_S], st[ACC_SS] = st[OK_N], st[OK_S], st[OK_SS]
     st[SNAP_N], st[SNAP_S], st[SNAP_SS] = st[OK_N], st[OK_S], st[OK_SS]
-    return _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2], var0)[0]
+    return _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, var0, False)
+
+
+@njit(cache=True, inline="always")
+def _carry(st, i, w, var):
+    """State ``i`` of the load observer's filter carried into a new move in the share ``w`` of
+    it that still holds (the rest new and independent): its mean and its covariances with the
+    others times w, its variance ``var``."""
+    st[KM + i] *= w
+    for j in range(N_KF):
+        st[KP + N_KF * i + j] *= w
+        st[KP + N_KF * j + i] *= w
+    st[KP + (N_KF + 1) * i] = var
 
 
 @njit(cache=True, inline="always")
@@ -186,6 +228,8 @@ def _make_run(observer):
             p_fast, n_fast, hold_var, drift = st[P_FAST], st[N_FAST], st[HOLD_VAR], pr[HOLD_DRIFT]
             if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
                 st[LOAD_VAR] = var0
+                st[KP + (N_KF + 1) * 2] = st[KP + (N_KF + 1) * 3] = 1.0  # the relation's errors, in standard errors
+                st[KH] = 1.0
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
             for i in range(m):
@@ -231,13 +275,12 @@ def _make_run(observer):
                     if observe and c != 0.0 and raw == 0.0:  # the flow ended with a run-on that changes with the load
                         s_move += q_last * inv_ain_e * g_off_e if c > 0.0 else -q_last * inv_ain_r * g_off_r
                     if observe and st[ACC_N] > 0.0:  # a move ends: what it showed becomes the prior
-                        post, st[B_HOLD], var, st[P_LB], st[P_BB] = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS],
-                                                                               dt, st[BIAS2], var0)
-                        st[LOAD_PRIOR], st[LOAD_VAR] = post, var + load_step * load_step
+                        post = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, var0, True)
+                        st[LOAD_VAR] += load_step * load_step
                         if at_stop == 0.0:  # the move integrated with the old load (a stop has re-zeroed it)
                             x = min(max(x + s_move * (post - load), 0.0), stroke)
                         load = post
-                        for col in range(ACC_N, BIAS2 + 1):
+                        for col in range(ACC_N, OK_SS + 1):
                             st[col] = 0.0
                     if observe and c_new != 0.0:
                         # a move starts from the hold level as it is now: the part of it that is the
@@ -245,11 +288,15 @@ def _make_run(observer):
                         # new samples, independent: b -> w·b, P_Lb -> w·P_Lb, and P_bb takes the new
                         # level's variance less what it shares with the old
                         w_old = st[HOLD_W]
-                        st[B_HOLD] *= w_old
-                        st[P_LB] *= w_old
-                        st[P_BB] = max(w_old * w_old * (st[P_BB] - st[HOLD_SE2_0]) + st[HOLD_SE2], 0.0)
+                        _carry(st, 1, w_old, max(w_old * w_old * (st[P_BB] - st[HOLD_SE2_0]) + st[HOLD_SE2], 0.0))
                         st[HOLD_SE2_0] = st[HOLD_SE2]
                         st[HOLD_W] = 1.0
+                        # the supply relation's errors hold at the supply pressure they were learnt at,
+                        # and are forgotten over RELATION_SPAN of a change of it
+                        rho = math.exp(-abs(p_hold - st[HOLD_AT_MOVE]) / RELATION_SPAN) if st[HOLD_AT_MOVE] > 0.0 else 1.0
+                        for e in (E_EXT - KM, E_RET - KM):
+                            _carry(st, e, rho, rho * rho * st[KP + (N_KF + 1) * e] + (1.0 - rho * rho))
+                        st[HOLD_AT_MOVE] = p_hold
                     c = c_new
                     t_move = 0.0
                     s_move = 0.0
@@ -339,28 +386,25 @@ def _make_run(observer):
                                 # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
                                 q_s = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
                                 if c > 0.0:
-                                    drive = ain_e * pi - aout_e * po - f_e - load
-                                    gain = drive / (n_e * q)
-                                    n_exp = n_e
+                                    gain = (ain_e * pi - aout_e * po - f_e - load) / (n_e * q)
                                 else:
-                                    drive = ain_r * pi - aout_r * po - f_r + load
-                                    gain = -drive / (n_r * q)
-                                    n_exp = n_r
+                                    gain = -(ain_r * pi - aout_r * po - f_r + load) / (n_r * q)
                                 # the load at which the model's flow equals the supply relation's
-                                # (Newton from the current one), and the relation's error as a load:
-                                # sup_err moves it by sup_err*drive/n, much more at 30 than at 5 MPa
+                                # (Newton from the current one)
                                 implied = min(max(load + gain * (q - q_s), -load_max), load_max)
                                 st[ACC_N] += 1.0
                                 st[ACC_S] += implied
                                 st[ACC_SS] += implied * implied
-                                # relative error of the relation, and its absolute error at small drops
-                                # (the hold level's error is the filter's second state); and how the
-                                # hold level's error moves this sample's load: dq_s/dd = 1/(a + 2bQ)
-                                rel = sup_err * sup_err + drop_err * drop_err / max(d_slow, drop_err) ** 2
-                                b = math.sqrt(rel) * drive / n_exp
-                                st[BIAS2] = b * b
+                                # how this sample's load moves with the filter's states (H): with the
+                                # hold level's error, -gain·dq_s/dd, dq_s/dd = 1/(a + 2bQ); with the
+                                # relation's error in this direction (in its standard errors: a relative
+                                # error err of q_s moves the load by -gain·q_s·err, err² = rel² + abs²/d²,
+                                # much more at 30 than at 5 MPa, where a load matters less to the flow)
+                                err = math.sqrt(sup_err * sup_err + drop_err * drop_err / max(d_slow, drop_err) ** 2)
                                 st[S_SENS] = -gain / (sup_a + 2.0 * sup_b * q_s)
-                                new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, st[BIAS2], var0)[0]
+                                st[KH + 2] = -gain * q_s * err if c > 0.0 else 0.0
+                                st[KH + 3] = 0.0 if c > 0.0 else -gain * q_s * err
+                                new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, var0, False)
                                 # what the move has integrated so far was with the old load: correct
                                 # it to the new one, to first order (s_move = dx/dload over the move)
                                 x += s_move * (new - load)

@@ -1,6 +1,7 @@
 """Calibration from logs: steady strokes with a displacement sensor (Eq. 31), and
 self-calibration from full strokes without one."""
 
+import numpy as np
 import pytest
 
 from hydrapos.calibration.model import CalibrationError
@@ -148,3 +149,45 @@ def test_supply_relation_from_sensor_logs_and_from_full_strokes(dn20, runs):
             q = q_lpm / 60000
             assert float(model.drop(q)) == pytest.approx(_supply_truth(dn20, q), rel=tol), q_lpm
             assert float(model.flow(model.drop(q))) == pytest.approx(q, rel=1e-12)
+
+
+def _rest_log(levels, rests, noise=0.1e6, seed=0):
+    """A log of rests at the supply levels ``levels`` [Pa] lasting ``rests`` [s], each followed
+    by a 1 s move (p_in 1 MPa lower while it moves), 2 kHz."""
+    from pathlib import Path
+
+    from hydrapos.io.tables import Log
+
+    rng = np.random.default_rng(seed)
+    cmd, p_in = [], []
+    for level, rest in zip(levels, rests):
+        n = int(rest * 2000)
+        cmd += [0] * n + [1] * 2000
+        p_in += [level] * n + [level - 1e6] * 2000
+    p_in = np.array(p_in) + noise * rng.standard_normal(len(p_in))
+    t = np.arange(len(cmd)) / 2000.0
+    return Log(Path("rests.csv"), t, np.array(cmd, float), {"p_in": p_in, "p_out": np.zeros(len(t))},
+               metadata={"sample_rate_hz": 2000.0})
+
+
+def test_hold_levels_pool_the_settled_rests_of_a_steady_supply():
+    """Three rests of 1.2 s at one supply level: each move's hold level is the mean of the three
+    rests' last 0.5 s (by hand: 3000 samples), within 0.1 MPa / sqrt(3000) x 4 of the truth; a
+    0.5 s rest is not settled and keeps its own; a supply that moved by 0.1 MPa between rests
+    (20 standard errors of a 0.5 s mean) is not pooled."""
+    from hydrapos.calibration.strokes import hold_levels
+
+    log = _rest_log([20e6] * 4, [1.2, 1.2, 0.5, 1.2])
+    levels = hold_levels(log)
+    starts = [2400, 2400 + 2000 + 2400, 2400 + 2000 + 2400 + 2000 + 1000, 2400 + 2000 + 2400 + 2000 + 1000 + 2000 + 2400]
+    assert sorted(levels) == starts
+    p = log.channels["p_in"]
+    by_hand = np.mean(np.r_[p[starts[0] - 1000:starts[0]], p[starts[1] - 1000:starts[1]], p[starts[3] - 1000:starts[3]]])
+    for a in (starts[0], starts[1], starts[3]):
+        assert levels[a] == pytest.approx(by_hand, rel=1e-12)
+    assert abs(by_hand - 20e6) < 4 * 0.1e6 / np.sqrt(3000)
+    assert levels[starts[2]] == pytest.approx(np.mean(p[starts[2] - 1000:starts[2]]), rel=1e-12)  # its own
+    moved = _rest_log([20e6, 20e6, 20.1e6], [1.2, 1.2, 1.2])
+    p = moved.channels["p_in"]
+    for a, level in hold_levels(moved).items():
+        assert level == pytest.approx(np.mean(p[a - 1000:a]), rel=1e-12)

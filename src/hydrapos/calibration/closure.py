@@ -35,7 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
-from hydrapos.calibration.strokes import _hold_level, _moves
+from hydrapos.calibration.strokes import _hold_level, _moves, hold_levels
 from hydrapos.calibration.supply import fit_supply_points
 from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
@@ -296,15 +296,18 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
     gives the drop below the hold level and the model's mean flow there (the load observer
     compares exactly these two). None with fewer than two such moves."""
     drops, flows = [], []
+    holds = {}
     for c in closures:
         for m in c.moves:
             log = logs[m.log]
+            if m.log not in holds:
+                holds[m.log] = hold_levels(log)
             t = log.time
             a = int(np.searchsorted(t, m.start))
             end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
             steady = (t >= m.start + SUPPLY_FROM) & (t <= end - 0.2)
             settled = a >= int(SUPPLY_HOLD * log.sample_rate) and not log.valve_cmd[a - int(SUPPLY_HOLD * log.sample_rate):a].any()
-            hold = _hold_level(log, a) if settled else np.nan
+            hold = holds[m.log].get(a, np.nan) if settled else np.nan
             if steady.sum() < int(SUPPLY_MIN * log.sample_rate) or not np.isfinite(hold):
                 continue
             model = calibration.model(pipe, _direction(m))

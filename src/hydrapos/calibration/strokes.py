@@ -55,6 +55,7 @@ def points_from_logs(logs: list[Log], circuit: Circuit, pipe: str, window=(0.2, 
             raise CalibrationError(f"{log.path}: no x_mm column; use self-calibration (--self) for logs "
                                    "without a displacement sensor")
         x = log.channels["x"]
+        holds = hold_levels(log)
         for a, b in _moves(log.valve_cmd):
             cmd = int(log.valve_cmd[a])
             area = circuit.cylinder.area_rodless if cmd > 0 else circuit.cylinder.area_rod
@@ -69,7 +70,7 @@ def points_from_logs(logs: list[Log], circuit: Circuit, pipe: str, window=(0.2, 
             p_in = np.nanmean(log.channels["p_in"][seg][sel])
             p_out = np.nanmean(log.channels["p_out"][seg][sel])
             rows.append((pipe, "extend" if cmd > 0 else "retract", p_in, p_out, abs(slope) * area,
-                         _hold_level(log, a) - p_in))
+                         holds[a] - p_in))
     if not rows:
         raise CalibrationError("no steady stroke found in the logs (a move must cross 20-80 % of the stroke)")
     cols = list(zip(*rows))
@@ -84,6 +85,36 @@ def _hold_level(log: Log, a: int) -> float:
     if a == 0 or not (log.valve_cmd[hold] == 0).all():
         return np.nan
     return float(np.nanmean(log.channels["p_in"][hold]))
+
+
+SETTLED = 1.0  # s of rest before a hold level counts as the supply's own: after a stop it takes > 0.5 s to settle
+AGREE = 4.0  # standard errors within which the settled rests of a log must agree to be pooled
+
+
+def hold_levels(log: Log) -> dict[int, float]:
+    """The supply pressure at rest before each move (first sample -> Pa) that follows a hold: the
+    mean over the last 0.5 s of the holds of the log that lasted ``SETTLED`` s or more, pooled,
+    where those agree within ``AGREE`` standard errors of each (a supply that held still: on a
+    bench one pressure per log); else each move's own (:func:`_hold_level`). A 0.5 s mean of
+    0.1 MPa noise is 3 kPa uncertain; the three 1 s rests of a bench sweep's log read it to
+    1.8 kPa together (on the presets' runs the per-rest means missed the true rest level by up
+    to 5.8 kPa, the pooled by up to 2.7), which is most of what a supply relation's drop at
+    DN10's and a retraction's small flows is uncertain by. Assumed: the supply at rest does not
+    move within the log by less than that test sees (a few kPa)."""
+    rate, cmd, p_in = log.sample_rate, log.valve_cmd, log.channels["p_in"]
+    own, settled = {}, []
+    for a, _ in _moves(cmd):
+        own[a] = _hold_level(log, a)
+        rest = slice(max(0, a - int(SETTLED * rate)), a)
+        if a >= int(SETTLED * rate) and not cmd[rest].any() and np.isfinite(own[a]):
+            samples = p_in[a - int(HOLD * rate):a]
+            settled.append((a, own[a], np.nanstd(samples) / np.sqrt(np.isfinite(samples).sum())))
+    if len(settled) < 2:
+        return own
+    pooled = float(np.mean([m for _, m, _ in settled]))  # windows of equal length: the mean of the means
+    if any(abs(m - pooled) > AGREE * se for _, m, se in settled):
+        return own
+    return {a: pooled if any(a == b for b, _, _ in settled) else level for a, level in own.items()}
 
 
 @dataclass(frozen=True)
@@ -136,6 +167,7 @@ def full_strokes(log: Log) -> list[FullStroke]:
     cmd, time, p_in, p_out = log.valve_cmd, log.time, log.channels["p_in"], log.channels["p_out"]
     out = []
     last_stop: int | None = None  # the command direction of the stop the piston rests at
+    holds = hold_levels(log)
     for a, b in _moves(cmd):
         hold = slice(max(0, a - int(0.5 * rate)), a)
         before = np.nanmedian(p_in[hold]) if a > 0 and (cmd[hold] == 0).all() else np.nan
@@ -146,7 +178,7 @@ def full_strokes(log: Log) -> list[FullStroke]:
             seg = slice(start, stop)
             dt = np.diff(time[start - 1:stop])
             out.append(FullStroke(str(log.path), "extend" if direction > 0 else "retract", start, stop,
-                                  p_in[seg], p_out[seg], dt, _hold_level(log, a)))
+                                  p_in[seg], p_out[seg], dt, holds[a]))
         last_stop = direction if window is not None else None
     return out
 

@@ -578,12 +578,12 @@ def test_the_supply_relations_error_is_forgotten_as_the_supply_moves():
     est.update(t, cmd, supply, np.zeros(8000))  # rest at 20 MPa, a move, rest at 23 MPa
     st = est.state[0]
     assert st[EK.HOLD_AT_MOVE] == pytest.approx(20e6, rel=1e-12)
-    st[EK.E_EXT], st[EK.KP + 2 * (EK.N_KF + 1)] = 1.5, 0.1
+    st[EK.E_EXT], st[EK.VAR_EXT] = 1.5, 0.1
     est.update(t[-1] + 0.0005 * np.arange(1, 201), np.ones(200), np.full(200, 23e6), np.zeros(200))  # past delay_on
     rho = np.exp(-abs(st[EK.HOLD_AT_MOVE] - 20e6) / 3e6)
     assert abs(st[EK.HOLD_AT_MOVE] - 23e6) < 0.2e6  # the short mean still closing in on the new level
     assert st[EK.E_EXT] == pytest.approx(1.5 * rho, rel=1e-12)
-    assert st[EK.KP + 2 * (EK.N_KF + 1)] == pytest.approx(rho ** 2 * 0.1 + 1 - rho ** 2, rel=1e-12)
+    assert st[EK.VAR_EXT] == pytest.approx(rho ** 2 * 0.1 + 1 - rho ** 2, rel=1e-12)
 
 
 def test_the_hold_levels_error_is_carried_in_the_share_the_new_samples_left():

@@ -32,7 +32,7 @@ N_KF = 4
 KM, KP, KH = 41, 41 + N_KF, 41 + N_KF + N_KF * N_KF
 N_STATE = KH + N_KF
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
-LOAD_VAR, P_LB, P_BB = KP, KP + 1, KP + N_KF + 1
+LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
 S_SENS = KH + 1
 # flag bits
 BAD_SAMPLE = 1  # a pressure is NaN or out of range: the flow is held, the uncertainty grows
@@ -228,7 +228,7 @@ def _make_run(observer):
             p_fast, n_fast, hold_var, drift = st[P_FAST], st[N_FAST], st[HOLD_VAR], pr[HOLD_DRIFT]
             if observe and st[LOAD_VAR] == 0.0:  # never observed: the prior
                 st[LOAD_VAR] = var0
-                st[KP + (N_KF + 1) * 2] = st[KP + (N_KF + 1) * 3] = 1.0  # the relation's errors, in standard errors
+                st[VAR_EXT] = st[VAR_RET] = 1.0  # the relation's errors, in standard errors
                 st[KH] = 1.0
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]

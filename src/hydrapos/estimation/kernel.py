@@ -469,7 +469,7 @@ _run_plain, _run_observed = _make_run(False), _make_run(True)
 
 
 TIME_CHUNK = 256  # samples of time-major readings rearranged at a time (3 x N x 256 doubles stay in cache)
-TILE = 32  # the rearrangement's tile, samples x cylinders
+TILE_SAMPLES, TILE_CYLINDERS = 32, 16  # the rearrangement's tile (the fastest of 16-256 x 8-256 tried)
 
 
 @njit(cache=True)
@@ -477,13 +477,15 @@ def cylinder_major(a, k, out):
     """``out[j, i] = a[k + i, j]``: samples k, k+1, ... of time-major readings (M, N), as a stream
     comes, into the loop's cylinder-major layout (N, c), tile by tile so that each tile's rows and
     columns stay in cache (numpy's copy of a transpose walks one of them a page apart per element:
-    the whole (M, N) -> (N, M) copy took more than half of ``update``'s time on a face's batch)."""
+    the whole (M, N) -> (N, M) copy took more than half of ``update``'s time on a face's batch).
+    Within a tile each sample's row is read along the cylinders."""
     n, c = out.shape
-    for i0 in range(0, c, TILE):
-        i1 = min(i0 + TILE, c)
-        for j0 in range(0, n, TILE):
-            for j in range(j0, min(j0 + TILE, n)):
-                for i in range(i0, i1):
+    for i0 in range(0, c, TILE_SAMPLES):
+        i1 = min(i0 + TILE_SAMPLES, c)
+        for j0 in range(0, n, TILE_CYLINDERS):
+            j1 = min(j0 + TILE_CYLINDERS, n)
+            for i in range(i0, i1):
+                for j in range(j0, j1):
                     out[j, i] = a[k + i, j]
 
 

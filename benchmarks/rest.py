@@ -46,7 +46,7 @@ def run(rest: float, tuning, circuit) -> dict:
     error = np.array([abs(r.error) for r in results]) * 1e3
     load_error = ctl.estimator.state[:, EK.LOAD] / 1e3 - load
     out = {}
-    for band, sel in (("5-10", supply <= 10.0), ("10-31.5", supply > 10.0)):
+    for band, sel in (("5-10", supply < 10.0), ("10-31.5", supply >= 10.0)):  # as compare.bands: 10 MPa above
         out[band] = {"moves": int(sel.sum()), "p95_error_mm": float(np.percentile(error[sel], 95)),
                      "max_error_mm": float(error[sel].max()),
                      "load_rms_error_kn": float(np.sqrt(np.mean(load_error[sel] ** 2)))}

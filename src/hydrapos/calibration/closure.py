@@ -35,7 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
-from hydrapos.calibration.strokes import _hold_level, _moves, hold_levels
+from hydrapos.calibration.strokes import SETTLED, _hold_level, _moves, hold_levels
 from hydrapos.calibration.supply import fit_supply_points
 from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
@@ -48,7 +48,6 @@ RISE = (3.0, 6.0)  # σ: the two crossings of the rise after an arrival that are
 FAST = 0.005  # s: running mean of p_in for the wave and arrival signatures
 STEADY = (0.6, 0.3)  # s before a detected stop: where the drop's level before the arrival is read
 SUPPLY_FROM, SUPPLY_MIN = 0.5, 0.3  # s: a move's steady part for the supply relation starts, and lasts at least
-SUPPLY_HOLD = 1.0  # s of hold before such a move: after a stop the supply pressure takes > 0.5 s to settle
 
 
 @dataclass(frozen=True)
@@ -306,7 +305,8 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
             a = int(np.searchsorted(t, m.start))
             end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
             steady = (t >= m.start + SUPPLY_FROM) & (t <= end - 0.2)
-            settled = a >= int(SUPPLY_HOLD * log.sample_rate) and not log.valve_cmd[a - int(SUPPLY_HOLD * log.sample_rate):a].any()
+            rest = int(SETTLED * log.sample_rate)  # after a stop the supply takes > 0.5 s to settle
+            settled = a >= rest and not log.valve_cmd[a - rest:a].any()
             hold = holds[m.log].get(a, np.nan) if settled else np.nan
             if steady.sum() < int(SUPPLY_MIN * log.sample_rate) or not np.isfinite(hold):
                 continue

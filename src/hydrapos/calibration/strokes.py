@@ -114,7 +114,8 @@ def hold_levels(log: Log) -> dict[int, float]:
     pooled = float(np.mean([m for _, m, _ in settled]))  # windows of equal length: the mean of the means
     if any(abs(m - pooled) > AGREE * se for _, m, se in settled):
         return own
-    return {a: pooled if any(a == b for b, _, _ in settled) else level for a, level in own.items()}
+    pooled_at = {a for a, _, _ in settled}
+    return {a: pooled if a in pooled_at else level for a, level in own.items()}
 
 
 @dataclass(frozen=True)

@@ -203,3 +203,33 @@ def test_sensor_feedback_does_not_stop_on_its_first_noisy_samples(dn20):
     plant.run([Step(0, 0.5, external_force=30e3)])
     r = run_move(plant, SensorFeedback(0.9, run_on_time=0.124), 0.1, external_force=30e3)
     assert r.time_to_target > 0.3 and abs(r.error) < 18e-3
+
+
+def test_moves_in_sequence_start_from_the_controllers_belief(dn20, tuned):
+    """A face's second move is not told where the piston is. Time-based believes the first move
+    got where it was sent; the pressure-based controller starts from its estimate. An estimate
+    put 50 mm high after the first move (as a bias would) must carry: the second move, 400 ->
+    200 mm, then stops ~50 mm short of its target in true position, 150 mm (a fresh start
+    told the truth would not)."""
+    from hydrapos.control import run_moves, run_sequence
+    from hydrapos.estimation import kernel as EK
+
+    timed = TimeBased(0.9, 0.15, 0.1)
+    with pytest.raises(ValueError, match="first move needs x0"):
+        timed.start(0.3)
+    timed.start(0.3, 0.0)
+    assert timed.believed_position() == pytest.approx([0.3])
+
+    plant = Plant(dn20, supply_pressure=20e6, seed=5)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    first = run_moves(plant, ctl, 0.4, rest=0.5)[0]
+    assert abs(first.error) < 9e-3
+    ctl.estimator.state[:, EK.X] += 0.05
+    second = run_moves(plant, ctl, 0.2, rest=0.5, known_start=False)[0]
+    assert second.final == pytest.approx(0.15, abs=9e-3)
+    assert second.x0 == pytest.approx(first.final, abs=1e-3)  # the record keeps the true start
+
+    moves = run_sequence(Plant(dn20, supply_pressure=20e6, n=2, seed=5), PressureBased(tuned, 0.9, pipe="DN20", n=2),
+                         [[0.4, 0.3], [0.2, 0.6]], rest=0.5)
+    assert [len(m) for m in moves] == [2, 2]
+    assert all(abs(r.error) < 9e-3 for m in moves for r in m)

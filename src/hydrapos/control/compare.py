@@ -121,7 +121,7 @@ class Tuning:
 def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     """Bench logs with a displacement sensor at four pressures (flow models and the supply
     relation), then one sensor log at 18 MPa (the valve's delays and the run-on) and one more
-    under a 15 kN load (how the run-on changes with the load). And a self-calibration with no
+    under a 15 kN load (how both change with the load). And a self-calibration with no
     sensor: the same bench logs without it and the working cycle twice at 18 MPa (closures),
     alone and keeping the sensor log's delays."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
@@ -130,11 +130,13 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
             for i, p in enumerate((5.0, 12.0, 20.0, 31.0))]
     cal = calibrate_points(points_from_logs([r.as_log() for r in runs], circuit, pipe), circuit).calibration
     train = Plant(circuit, supply_pressure=18e6, seed=9).run(TRAINING)[0].as_log()
-    cal = identify_delays([train], cal, circuit.cylinder.stroke, pipe)[0]
-    ref = REFERENCE_MPA * 1e6
-    speeds = tuple(abs(float(solve(circuit, d, ref, 0.05e6).speed)) for d in ("extend", "retract"))
     loaded = Plant(circuit, supply_pressure=18e6, seed=10).run(
         [dataclasses.replace(s, external_force=TRAINING_LOAD) for s in TRAINING])[0].as_log()
+    # the delays, the stop delays as lines in the load: where a move ends in the estimate follows
+    # the estimated load (else a face's next move starts from an estimate off by the change)
+    cal = identify_delays([train, loaded], cal, circuit.cylinder.stroke, pipe, loads=[0.0, TRAINING_LOAD])[0]
+    ref = REFERENCE_MPA * 1e6
+    speeds = tuple(abs(float(solve(circuit, d, ref, 0.05e6).speed)) for d in ("extend", "retract"))
     run_on, run_on_loaded = identify_run_on([train]), identify_run_on([loaded])
     per_load = tuple((run_on_loaded[d] - run_on[d]) / TRAINING_LOAD if d in run_on and d in run_on_loaded else 0.0
                      for d in (1, -1))

@@ -53,10 +53,14 @@ class Controller:
         self.direction = np.zeros(n, dtype=np.int8)
         self.switchings = np.zeros(n, dtype=np.int64)
 
-    def start(self, target, x0, t0: float = 0.0) -> None:
-        """Begin a move of every cylinder from ``x0`` to ``target`` [m] (scalars or (N,))."""
+    def start(self, target, x0=None, t0: float = 0.0) -> None:
+        """Begin a move of every cylinder from ``x0`` to ``target`` [m] (scalars or (N,)).
+        ``x0`` None: from where the controller believes each cylinder is
+        (:meth:`believed_position`), as on a face between moves, where nobody tells it."""
         target = np.broadcast_to(np.asarray(target, dtype=float), (self.n,)).copy()
-        x0 = np.broadcast_to(np.asarray(x0, dtype=float), (self.n,)).copy()
+        x0 = self.believed_position() if x0 is None else np.broadcast_to(np.asarray(x0, dtype=float), (self.n,)).copy()
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("no start position: the first move needs x0 (the controller has no belief yet)")
         bad = np.flatnonzero(~((target >= 0.0) & (target <= self.stroke)))
         if bad.size:
             raise ValueError(f"target {target[bad[0]] * 1e3:g} mm (cylinder {bad[0]}) is outside the stroke "
@@ -69,6 +73,12 @@ class Controller:
         self._last = {ch: np.full(self.n, np.nan) for ch in self.channels}
         self._same = {ch: np.zeros(self.n, dtype=np.int64) for ch in self.channels}
         self._begin()
+
+    def believed_position(self) -> np.ndarray:
+        """Where the controller believes each cylinder is [m]: with nothing that measures it,
+        where its last move was sent (time-based control assumes it got there); NaN before
+        the first move."""
+        return self.target.copy() if hasattr(self, "target") else np.full(self.n, np.nan)
 
     def _begin(self) -> None:
         """Subclass hook at the start of a move."""
@@ -170,10 +180,14 @@ class PressureBased(_CutOff):
         self._x = np.zeros(n)
         self._v = np.zeros(n)
 
-    def start(self, target, x0, t0=0.0):
-        self.estimator.state[:, EK.X] = x0  # a move starts from a known position ...
-        self.estimator.state[:, EK.SIG] = 0.0
+    def start(self, target, x0=None, t0=0.0):
+        if x0 is not None:  # a move from a known position ...
+            self.estimator.state[:, EK.X] = x0
+            self.estimator.state[:, EK.SIG] = 0.0
         super().start(target, x0, t0)
+
+    def believed_position(self) -> np.ndarray:
+        return self.estimator.x  # ... or from where the estimate has it
 
     def _observe(self, time, valve_cmd_now, measured):
         # ... and the estimator follows every sample, moving or not
@@ -215,7 +229,11 @@ class SensorFeedback(_CutOff):
         self._x = np.full((self.window, self.n), np.nan)
         self._k = 0
 
+    def believed_position(self) -> np.ndarray:
+        return self._last_x.copy() if hasattr(self, "_last_x") else np.full(self.n, np.nan)  # the sensor's
+
     def _observe(self, time, valve_cmd_now, measured):
+        self._last_x = np.asarray(measured["x"], dtype=float)
         i = self._k % self.window
         self._t[i] = time
         self._x[i] = np.asarray(measured["x"], dtype=float)

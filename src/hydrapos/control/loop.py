@@ -29,13 +29,15 @@ class MoveResult:
 
 
 def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0, max_time: float = 60.0,
-              external_force=None, rest: float = 0.0) -> list[MoveResult]:
+              external_force=None, rest: float = 0.0, known_start: bool = True) -> list[MoveResult]:
     """Drive every circuit of ``plant`` to its target [m] from where it rests, hold each for
     ``settle`` seconds after its valve went off, and report where each stopped.
     ``external_force`` [N, scalar or per circuit] acts throughout (+ pushes the rod in);
     default each circuit's load. ``rest`` [s] at rest first, the controller watching (as
     one on a face always is: its estimator learns the supply pressure at rest). The
-    controller must be made for ``plant.n`` cylinders."""
+    controller must be made for ``plant.n`` cylinders. ``known_start`` False: the controller is
+    not told where the pistons start, it moves from where it believes they are (a face's
+    moves after the first: :func:`run_sequence`)."""
     n = plant.n
     if controller.n != n:
         raise ValueError(f"the controller drives {controller.n} cylinders, the plant has {n}")
@@ -47,7 +49,7 @@ def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0
         readings = plant.step(idle, external_force)
     x0 = readings.true["x"].copy()
     t_begin = float(readings.time[0])
-    controller.start(targets, x0, t_begin)
+    controller.start(targets, x0 if known_start else None, t_begin)
     cmd = np.zeros(n, np.int8)
     t_off = np.where(controller.status != "moving", t_begin, np.nan)
     settle_steps = int(round(settle / dt))
@@ -83,6 +85,19 @@ def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0
                                   int(controller.switchings[i]), str(controller.status[i]), str(controller.fault[i]),
                                   time[: end[i] + 1], xi, command[: end[i] + 1, i]))
     return results
+
+
+def run_sequence(plant: Plant, controller: Controller, targets, rest: float = 1.0, settle: float = 1.0,
+                 max_time: float = 60.0, external_force=None) -> list[list[MoveResult]]:
+    """Moves one after another on the same plant and controller, as a face runs them: ``targets``
+    (K, N) [m], move k of every circuit to ``targets[k]``, ``rest`` [s] at rest before each
+    (the controller watching). The first move starts from a known position (a piston resting
+    at its stop); the others from where the controller believes it is, so an estimate's error
+    carries from move to move until a stop re-zeros it, and what an estimator has learnt
+    (the load, the supply pressure at rest) carries too. Per move, the circuits' results."""
+    targets = np.atleast_2d(np.asarray(targets, dtype=float))
+    return [run_moves(plant, controller, row, settle, max_time, external_force, rest, known_start=k == 0)
+            for k, row in enumerate(targets)]
 
 
 def run_move(plant: Plant, controller: Controller, target: float, settle: float = 1.0,

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.control.compare import STRATEGIES, _controller, calibrate_for
+from hydrapos.control.compare import STRATEGIES, _controller, _progress, calibrate_for
 from hydrapos.control.loop import run_moves, run_sequence
 from hydrapos.params import load_preset
 from hydrapos.sim.plant import Plant, Step
@@ -98,11 +98,12 @@ def main(argv=None):
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     circuits = [load_preset(name) for name in args.preset]
-    tunings = {c.name: calibrate_for(c, c.pipe_label) for c in circuits}
+    tunings = {c.name: calibrate_for(c, c.pipe_label) for c in _progress(circuits, desc="calibrate", unit="circuit")}
     jobs = [(s, c, tunings[c.name], args.rest, seq) for c in circuits for s in (args.strategy or STRATEGIES)
             for seq in (False, True)]
     with ProcessPoolExecutor(max_workers=2) as pool:
-        rows = [r for part in pool.map(run, jobs) for r in part]
+        rows = [r for part in _progress(pool.map(run, jobs), total=len(jobs), desc="sequence", unit="group")
+                for r in part]
     text, figures = table(rows)
     print(f"{len(CHAIN_MM)} moves in a chain from the retracted stop ({', '.join(f'{v:g}' for v in CHAIN_MM)} mm), "
           f"{len(PRESSURES_MPA)} pressures x loads {', '.join(f'{v:g}' for v in LOADS_KN)} kN, {args.rest:g} s rest "

@@ -1,7 +1,8 @@
 """Controllers that switch on/off directional valves to move cylinders to their targets.
 
 One interface for all, vectorised over N cylinders (one controller for a face's supports):
-:meth:`Controller.start` with each cylinder's target and known start position, then every
+:meth:`Controller.start` with each cylinder's target and known start position (or none: then
+from where the controller believes it is, as between a face's moves), then every
 control period (0.5 ms) :meth:`Controller.command` takes the sensor readings (SI, arrays of
 shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the commands
 (−1, 0 or +1 each). It runs unchanged against the simulator and, later, real I/O.

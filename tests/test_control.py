@@ -219,6 +219,10 @@ def test_moves_in_sequence_start_from_the_controllers_belief(dn20, tuned):
         timed.start(0.3)
     timed.start(0.3, 0.0)
     assert timed.believed_position() == pytest.approx([0.3])
+    sensed = SensorFeedback(0.9, run_on_time=0.1)
+    assert np.isnan(sensed.believed_position()).all()
+    sensed.command(0.0, [0], {"x": [0.42]})
+    assert sensed.believed_position() == pytest.approx([0.42])
 
     plant = Plant(dn20, supply_pressure=20e6, seed=5)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")

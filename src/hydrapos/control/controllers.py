@@ -53,6 +53,7 @@ class Controller:
         self.fault = np.full(n, "", dtype=object)
         self.direction = np.zeros(n, dtype=np.int8)
         self.switchings = np.zeros(n, dtype=np.int64)
+        self.target = np.full(n, np.nan)  # no move yet
 
     def start(self, target, x0=None, t0: float = 0.0) -> None:
         """Begin a move of every cylinder from ``x0`` to ``target`` [m] (scalars or (N,)).
@@ -79,7 +80,7 @@ class Controller:
         """Where the controller believes each cylinder is [m]: with nothing that measures it,
         where its last move was sent (time-based control assumes it got there); NaN before
         the first move."""
-        return self.target.copy() if hasattr(self, "target") else np.full(self.n, np.nan)
+        return self.target.copy()
 
     def _begin(self) -> None:
         """Subclass hook at the start of a move."""
@@ -223,6 +224,7 @@ class SensorFeedback(_CutOff):
     def __init__(self, stroke: float, run_on_time: float, window: int = 100, **kw):
         super().__init__(stroke, run_on_time, **kw)
         self.window = window
+        self._last_x = np.full(self.n, np.nan)  # the latest reading
         self._begin()
 
     def _begin(self) -> None:
@@ -231,13 +233,13 @@ class SensorFeedback(_CutOff):
         self._k = 0
 
     def believed_position(self) -> np.ndarray:
-        return self._last_x.copy() if hasattr(self, "_last_x") else np.full(self.n, np.nan)  # the sensor's
+        return self._last_x.copy()  # the sensor's
 
     def _observe(self, time, valve_cmd_now, measured):
-        self._last_x = np.asarray(measured["x"], dtype=float)
+        self._last_x = np.broadcast_to(np.asarray(measured["x"], dtype=float), (self.n,)).copy()
         i = self._k % self.window
         self._t[i] = time
-        self._x[i] = np.asarray(measured["x"], dtype=float)
+        self._x[i] = self._last_x
         self._k += 1
 
     def _position_speed(self, time, measured):

@@ -237,3 +237,29 @@ def test_moves_in_sequence_start_from_the_controllers_belief(dn20, tuned):
                          [[0.4, 0.3], [0.2, 0.6]], rest=0.5)
     assert [len(m) for m in moves] == [2, 2]
     assert all(abs(r.error) < 9e-3 for m in moves for r in m)
+
+
+def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
+    """What a face's next move starts from: where the estimate ends after a retraction under 20 kN
+    (no calibration saw it), 800 -> 300 mm at 20 MPa. The run-on grows with a load that helps a
+    retraction (DN20 at 18 MPa: 47 -> 92 ms from 0 to 15 kN), and with stop delays identified from
+    an unloaded sensor log alone the estimate ends 14 mm short of the piston (measured); with the
+    stop delays as lines in the load, from a second log at 15 kN, 9 mm (measured; the rest is not
+    traced: the start delay's change with the load, left constant, is a candidate)."""
+    import dataclasses
+
+    from hydrapos.control import run_moves
+    from hydrapos.control.compare import TRAINING, TRAINING_LOAD
+
+    logs = [Plant(dn20, supply_pressure=18e6, seed=s).run(
+        [dataclasses.replace(st, external_force=f) for st in TRAINING])[0].as_log() for s, f in ((9, 0.0), (10, TRAINING_LOAD))]
+    lines = identify_delays(logs, tuned, 0.9, "DN20", loads=[0.0, TRAINING_LOAD])[0]
+    left = {}
+    for name, cal in (("unloaded log", tuned), ("load lines", lines)):
+        plant = Plant(dn20, supply_pressure=20e6, x0=0.8, seed=6)
+        plant.run([Step(0, 0.5, external_force=20e3)])
+        ctl = PressureBased(cal, 0.9, pipe="DN20", observe_load=True)
+        r = run_moves(plant, ctl, 0.3, external_force=20e3, rest=1.0)[0]
+        left[name] = float(ctl.estimator.x[0] - r.final)  # > 0: the estimate ended short (above the piston)
+    assert left["unloaded log"] > 10e-3
+    assert 0.0 < left["load lines"] < left["unloaded log"] - 4e-3

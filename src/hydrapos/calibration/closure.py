@@ -35,7 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
-from hydrapos.calibration.strokes import SETTLED, _hold_level, _moves, hold_levels
+from hydrapos.calibration.strokes import _hold_level, _moves, hold_levels, settled
 from hydrapos.calibration.supply import fit_supply_points
 from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
@@ -305,9 +305,7 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
             a = int(np.searchsorted(t, m.start))
             end = m.end - (m.lag if np.isfinite(m.lag) else lag_fitted) if m.final else m.end
             steady = (t >= m.start + SUPPLY_FROM) & (t <= end - 0.2)
-            rest = int(SETTLED * log.sample_rate)  # after a stop the supply takes > 0.5 s to settle
-            settled = a >= rest and not log.valve_cmd[a - rest:a].any()
-            hold = holds[m.log].get(a, np.nan) if settled else np.nan
+            hold = holds[m.log].get(a, np.nan) if settled(log, a) else np.nan  # after a stop the supply takes > 0.5 s
             if steady.sum() < int(SUPPLY_MIN * log.sample_rate) or not np.isfinite(hold):
                 continue
             model = calibration.model(pipe, _direction(m))

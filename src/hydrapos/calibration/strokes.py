@@ -91,6 +91,12 @@ SETTLED = 1.0  # s of rest before a hold level counts as the supply's own: after
 AGREE = 4.0  # standard errors within which the settled rests of a log must agree to be pooled
 
 
+def settled(log: Log, a: int) -> bool:
+    """Whether the move starting at sample ``a`` follows a rest of at least ``SETTLED`` s."""
+    rest = int(SETTLED * log.sample_rate)
+    return a >= rest and not log.valve_cmd[a - rest:a].any()
+
+
 def hold_levels(log: Log) -> dict[int, float]:
     """The supply pressure at rest before each move (first sample -> Pa) that follows a hold: the
     mean over the last 0.5 s of the holds of the log that lasted ``SETTLED`` s or more, pooled,
@@ -102,19 +108,18 @@ def hold_levels(log: Log) -> dict[int, float]:
     DN10's and a retraction's small flows is uncertain by. Assumed: the supply at rest does not
     move within the log by less than that test sees (a few kPa)."""
     rate, cmd, p_in = log.sample_rate, log.valve_cmd, log.channels["p_in"]
-    own, settled = {}, []
+    own, rests = {}, []
     for a, _ in _moves(cmd):
         own[a] = _hold_level(log, a)
-        rest = slice(max(0, a - int(SETTLED * rate)), a)
-        if a >= int(SETTLED * rate) and not cmd[rest].any() and np.isfinite(own[a]):
+        if settled(log, a) and np.isfinite(own[a]):
             samples = p_in[a - int(HOLD * rate):a]
-            settled.append((a, own[a], np.nanstd(samples) / np.sqrt(np.isfinite(samples).sum())))
-    if len(settled) < 2:
+            rests.append((a, own[a], np.nanstd(samples) / np.sqrt(np.isfinite(samples).sum())))
+    if len(rests) < 2:
         return own
-    pooled = float(np.mean([m for _, m, _ in settled]))  # windows of equal length: the mean of the means
-    if any(abs(m - pooled) > AGREE * se for _, m, se in settled):
+    pooled = float(np.mean([m for _, m, _ in rests]))  # windows of equal length: the mean of the means
+    if any(abs(m - pooled) > AGREE * se for _, m, se in rests):
         return own
-    pooled_at = {a for a, _, _ in settled}
+    pooled_at = {a for a, _, _ in rests}
     return {a: pooled if a in pooled_at else level for a, level in own.items()}
 
 

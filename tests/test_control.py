@@ -239,6 +239,36 @@ def test_moves_in_sequence_start_from_the_controllers_belief(dn20, tuned):
     assert all(abs(r.error) < 9e-3 for m in moves for r in m)
 
 
+def test_the_sequence_comparison_compounds_a_time_based_miss(dn20, tmp_path):
+    """The chain of ``hydrapos compare --sequence``, two moves 0 -> 400 -> 100 mm at the time-based
+    controller's calibration pressure (20 MPa, no load). Time-based control believes the first
+    move got to 400 mm, so in sequence it times the second for 300 mm where the piston has
+    400 + e1 - 100 to go: at about its calibrated speed the second move's error is its single
+    move's error plus e1 (first move measured -6.8 mm, so the test can fail). Sensor feedback
+    believes its sensor: the same errors either way. The files hold every move."""
+    import json
+
+    import pandas as pd
+
+    from hydrapos.control.sequence import compare_sequence
+
+    table = compare_sequence({"paper-dn20": dn20}, tmp_path, strategies=("time-based", "sensor-feedback"),
+                             chain=(400.0, 100.0), pressures=(20.0,), loads_kn=(0.0,), workers=1)
+    moves = pd.read_csv(tmp_path / "sequence.csv")
+    assert len(moves) == 2 * 2 * 2 and (moves["status"] == "done").all()
+    err = moves.set_index(["strategy", "sequence", "move"])["error_mm"]
+    e1 = err["time-based", False, 1]
+    assert abs(e1) > 3.0 and err["time-based", True, 1] == pytest.approx(e1, abs=1e-9)
+    assert err["time-based", True, 2] == pytest.approx(err["time-based", False, 2] + e1, abs=1.0)
+    for seq in (False, True):
+        assert abs(err["sensor-feedback", seq, 2]) < 9.0
+    assert err["sensor-feedback", True, 2] == pytest.approx(err["sensor-feedback", False, 2], abs=0.1)
+    on_disk = json.loads((tmp_path / "sequence.json").read_text())
+    assert on_disk["table"] == table and on_disk["chain_mm"] == [400.0, 100.0]
+    assert [r["band"] for r in table] == ["10-31.5 MPa"] * 2
+    assert (tmp_path / "sequence.png").stat().st_size > 0
+
+
 def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
     """What a face's next move starts from: where the estimate ends after a retraction under 20 kN
     (no calibration saw it), 800 -> 300 mm at 20 MPa. The run-on grows with a load that helps a

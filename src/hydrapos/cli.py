@@ -452,15 +452,21 @@ def _known_strategies(ctx, param, value):
 @cli.command("compare")
 @circuit_options
 @click.option("--quick", is_flag=True, help="The reduced grid: one circuit, 24 conditions (about a minute on 2 cores).")
+@click.option("--sequence", is_flag=True,
+              help="Instead of the grid: a chain of six moves from the retracted stop at six pressures under 0 and "
+                   "20 kN, on one controller in sequence (as a face runs them) and as single moves "
+                   "(sequence.csv, sequence.json, sequence.png; both presets about 13 minutes on 2 cores).")
+@click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="With --sequence: seconds at rest before each move (default 1, as the grid).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Folder for runs.csv, summary.json, bands.json and the figures.")
+              help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence, its files).")
 @click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
               help="Run only this strategy, named as in the summary (repeat for several); default all six.")
-def compare_cmd(preset, params_file, quick, out_dir, strategies):
+def compare_cmd(preset, params_file, quick, sequence, rest, out_dir, strategies):
     """Run time-based, pressure-based (with and without the load observer) and sensor-feedback
     control over a grid of supply pressures, loads, moves, pipe layouts and valve response
     times on the simulator; print the error per strategy and pressure. The full grid (without
-    --quick) runs DN10 and DN20 unless a circuit is given."""
+    --quick) runs DN10 and DN20 unless a circuit is given; so does --sequence."""
     from hydrapos.control.compare import STRATEGIES, compare
 
     if quick or preset or params_file:
@@ -468,8 +474,18 @@ def compare_cmd(preset, params_file, quick, out_dir, strategies):
         circuits = {circuit.name: circuit}
     else:
         circuits = {name: load_preset(name) for name in ("paper-dn20", "paper-dn10")}
-    summary = compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES)
-    click.echo(format_summary(summary))
+    if sequence:
+        from hydrapos.control.sequence import CHAIN_MM, compare_sequence, format_table
+
+        rest = 1.0 if rest is None else rest
+        figures = compare_sequence(circuits, out_dir, strategies=strategies or STRATEGIES, rest=rest)
+        click.echo(f"moves {' -> '.join(f'{v:g}' for v in CHAIN_MM)} mm from the retracted stop, {rest:g} s at "
+                   "rest before each; |final error| [mm]")
+        click.echo(format_table(figures))
+    else:
+        if rest is not None:
+            raise click.UsageError("--rest applies to --sequence only (the grid rests 1 s before each move)")
+        click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES)))
     click.echo(f"written to {out_dir}")
 
 

@@ -50,6 +50,10 @@ STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-
 TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0),
             Step(-1, 1.0), Step(0, 0.5), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
 TRAINING_LOAD = 15e3  # N: the loaded identification log's load (none of the grid's loads)
+PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)  # the grid's supply pressures
+# the targets' bands: 95th-percentile final error within 18 mm at 5-10 MPa and 9 mm (1 % of the
+# stroke) at 10-31.5 MPa; 10 MPa counts in the upper band
+BANDS = (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, np.inf), 9.0))
 
 
 def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
@@ -96,7 +100,7 @@ def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:
     """The conditions: supply 5-31.5 MPa, targets 100-800 mm from other starts, both directions,
     loads 0-30 kN (+ pushes the rod in). Quick: the first circuit, two moves, loads 0 and 20 kN;
     full: every circuit, valve responses 30, 80 and 150 ms, five moves, four loads, two seeds."""
-    pressures = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)
+    pressures = PRESSURES_MPA
     if quick:
         moves, loads, seeds, names, valves = [(0.0, 400.0), (800.0, 300.0)], (0.0, 20.0), (1,), circuits[:1], (0.0,)
     else:
@@ -206,11 +210,11 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def bands(rows: list[dict]) -> list[dict]:
-    """Per strategy, the two pressure bands of the targets (5-10 and 10-31.5 MPa; 10 MPa
-    counts in the upper band): 95th percentile and worst final error."""
+    """Per strategy, the two pressure bands of the targets (``BANDS``): 95th percentile and
+    worst final error."""
     out = []
     for strategy in dict.fromkeys(r["strategy"] for r in rows):
-        for band, (lo, hi), target in (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, np.inf), 9.0)):
+        for band, (lo, hi), target in BANDS:
             e = np.array([r["abs_error_mm"] for r in rows if r["strategy"] == strategy and lo <= r["supply_mpa"] < hi])
             if e.size:
                 out.append({"strategy": strategy, "band": band, "n_runs": int(e.size),

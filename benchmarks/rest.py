@@ -23,31 +23,29 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.control.compare import calibrate_for, with_valve_response
-from hydrapos.control.controllers import PressureBased
+from hydrapos.control.compare import (BANDS, FULL_LOADS_KN, FULL_MOVES_MM, _controller, calibrate_for,
+                                      with_valve_response)
 from hydrapos.control.loop import run_moves
 from hydrapos.estimation import kernel as EK
 from hydrapos.params import load_preset
 from hydrapos.sim.plant import Plant, Step
 
-MOVES = [(0.0, 100.0), (0.0, 400.0), (100.0, 800.0), (800.0, 300.0), (600.0, 150.0)]  # the full grid's
-LOADS_KN = (0.0, 10.0, 20.0, 30.0)
 PRESSURES_MPA = (5.0, 10.0, 15.0, 25.0)
 
 
 def run(rest: float, tuning, circuit) -> dict:
-    conds = [(p, x0, t, load) for p in PRESSURES_MPA for x0, t in MOVES for load in LOADS_KN]
+    conds = [(p, x0, t, load) for p in PRESSURES_MPA for x0, t in FULL_MOVES_MM for load in FULL_LOADS_KN]
     supply, x0, target, load = (np.array(c, dtype=float) for c in zip(*conds))
     plant = Plant(circuit, n=len(conds), supply_pressure=supply * 1e6, x0=x0 * 1e-3, seed=1)
     plant.run([[Step(0, 0.5, external_force=f)] for f in load * 1e3])  # settled under its load, unwatched
-    ctl = PressureBased(tuning.calibration, circuit.cylinder.stroke, pipe=circuit.pipe_label, n=len(conds),
-                        observe_load=True, run_on_per_load=tuning.run_on_per_load)
+    ctl = _controller("pressure + load observer", circuit, tuning, circuit.pipe_label, len(conds))
     results = run_moves(plant, ctl, target * 1e-3, external_force=load * 1e3, rest=rest)
     error = np.array([abs(r.error) for r in results]) * 1e3
     load_error = ctl.estimator.state[:, EK.LOAD] / 1e3 - load
     out = {}
-    for band, sel in (("5-10", supply < 10.0), ("10-31.5", supply >= 10.0)):  # as compare.bands: 10 MPa above
-        out[band] = {"moves": int(sel.sum()), "p95_error_mm": float(np.percentile(error[sel], 95)),
+    for band, (lo, hi), _ in BANDS:
+        sel = (supply >= lo) & (supply < hi)
+        out[band.removesuffix(" MPa")] = {"moves": int(sel.sum()), "p95_error_mm": float(np.percentile(error[sel], 95)),
                      "max_error_mm": float(error[sel].max()),
                      "load_rms_error_kn": float(np.sqrt(np.mean(load_error[sel] ** 2)))}
     return out

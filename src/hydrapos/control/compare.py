@@ -54,6 +54,8 @@ PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)  # the grid's supply pressur
 # the targets' bands: 95th-percentile final error within 18 mm at 5-10 MPa and 9 mm (1 % of the
 # stroke) at 10-31.5 MPa; 10 MPa counts in the upper band
 BANDS = (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, np.inf), 9.0))
+FULL_MOVES_MM = ((0.0, 100.0), (0.0, 400.0), (100.0, 800.0), (800.0, 300.0), (600.0, 150.0))  # the full grid's
+FULL_LOADS_KN = (0.0, 10.0, 20.0, 30.0)
 
 
 def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
@@ -104,8 +106,7 @@ def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:
     if quick:
         moves, loads, seeds, names, valves = [(0.0, 400.0), (800.0, 300.0)], (0.0, 20.0), (1,), circuits[:1], (0.0,)
     else:
-        moves = [(0.0, 100.0), (0.0, 400.0), (100.0, 800.0), (800.0, 300.0), (600.0, 150.0)]
-        loads, seeds, names, valves = (0.0, 10.0, 20.0, 30.0), (1, 2), circuits, (30.0, 80.0, 150.0)
+        moves, loads, seeds, names, valves = FULL_MOVES_MM, FULL_LOADS_KN, (1, 2), circuits, (30.0, 80.0, 150.0)
     return [Condition(p, x0, t, load, s, name, valve)
             for name, valve, s, p, (x0, t), load in itertools.product(names, valves, seeds, pressures, moves, loads)]
 

@@ -45,9 +45,9 @@ def run(rest: float, tuning, circuit) -> dict:
     out = {}
     for band, (lo, hi), _ in BANDS:
         sel = (supply >= lo) & (supply < hi)
-        out[band.removesuffix(" MPa")] = {"moves": int(sel.sum()), "p95_error_mm": float(np.percentile(error[sel], 95)),
-                     "max_error_mm": float(error[sel].max()),
-                     "load_rms_error_kn": float(np.sqrt(np.mean(load_error[sel] ** 2)))}
+        out[band.removesuffix(" MPa")] = {
+            "moves": int(sel.sum()), "p95_error_mm": float(np.percentile(error[sel], 95)),
+            "max_error_mm": float(error[sel].max()), "load_rms_error_kn": float(np.sqrt(np.mean(load_error[sel] ** 2)))}
     return out
 
 

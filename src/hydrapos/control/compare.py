@@ -102,13 +102,12 @@ def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:
     """The conditions: supply 5-31.5 MPa, targets 100-800 mm from other starts, both directions,
     loads 0-30 kN (+ pushes the rod in). Quick: the first circuit, two moves, loads 0 and 20 kN;
     full: every circuit, valve responses 30, 80 and 150 ms, five moves, four loads, two seeds."""
-    pressures = PRESSURES_MPA
     if quick:
         moves, loads, seeds, names, valves = [(0.0, 400.0), (800.0, 300.0)], (0.0, 20.0), (1,), circuits[:1], (0.0,)
     else:
         moves, loads, seeds, names, valves = FULL_MOVES_MM, FULL_LOADS_KN, (1, 2), circuits, (30.0, 80.0, 150.0)
     return [Condition(p, x0, t, load, s, name, valve)
-            for name, valve, s, p, (x0, t), load in itertools.product(names, valves, seeds, pressures, moves, loads)]
+            for name, valve, s, p, (x0, t), load in itertools.product(names, valves, seeds, PRESSURES_MPA, moves, loads)]
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from hydrapos.control.compare import (BANDS, FULL_LOADS_KN, FULL_MOVES_MM, _controller, calibrate_for,
-                                      with_valve_response)
+                                      settled_plant, with_valve_response)
 from hydrapos.control.loop import run_moves
 from hydrapos.estimation import kernel as EK
 from hydrapos.params import load_preset
-from hydrapos.sim.plant import Plant, Step
 
 PRESSURES_MPA = (5.0, 10.0, 15.0, 25.0)
 
@@ -36,8 +35,7 @@ PRESSURES_MPA = (5.0, 10.0, 15.0, 25.0)
 def run(rest: float, tuning, circuit) -> dict:
     conds = [(p, x0, t, load) for p in PRESSURES_MPA for x0, t in FULL_MOVES_MM for load in FULL_LOADS_KN]
     supply, x0, target, load = (np.array(c, dtype=float) for c in zip(*conds))
-    plant = Plant(circuit, n=len(conds), supply_pressure=supply * 1e6, x0=x0 * 1e-3, seed=1)
-    plant.run([[Step(0, 0.5, external_force=f)] for f in load * 1e3])  # settled under its load, unwatched
+    plant = settled_plant(circuit, supply * 1e6, x0 * 1e-3, load * 1e3, 1)
     ctl = _controller("pressure + load observer", circuit, tuning, circuit.pipe_label, len(conds))
     results = run_moves(plant, ctl, target * 1e-3, external_force=load * 1e3, rest=rest)
     error = np.array([abs(r.error) for r in results]) * 1e3

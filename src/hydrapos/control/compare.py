@@ -6,8 +6,8 @@ time-based controller's calibration (20 MPa, no load) except by chance. The pres
 controllers are calibrated once per circuit (pipe layout and valve), on simulated bench
 logs with a displacement sensor at four pressures (flow models, the supply relation) and one
 sensor log at 18 MPa (the valve's delays; the sensor-feedback controller's run-on from the
-same log), and one more at 15 kN (how the run-on changes with the load, for the controller
-with the load observer). The self-calibrated controller sees no displacement sensor at all:
+same log), and one more at 15 kN (how the run-on and the stop delays change with the load,
+for the controllers with the load observer). The self-calibrated controller sees no displacement sensor at all:
 its flow models, delays (its run-on is the stop delay) and supply relation come from the same
 bench logs without the sensor and the working cycle twice at 18 MPa (closures between stops).
 The strategy "self-calibrated, sensor delays + observer" is a face where a few cylinders carry
@@ -170,15 +170,24 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
     raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")
 
 
+def settled_plant(circuit: Circuit, supply, x0, loads, seed: int) -> Plant:
+    """A plant of N circuits at their supply pressures [Pa] and starts [m], settled for 0.5 s
+    under their loads [N] (+ pushes the rod in) before any controller watches."""
+    loads = np.asarray(loads, dtype=float)
+    plant = Plant(circuit, n=len(loads), supply_pressure=np.asarray(supply, dtype=float),
+                  x0=np.asarray(x0, dtype=float), seed=seed)
+    plant.run([[Step(0, 0.5, external_force=f)] for f in loads])
+    return plant
+
+
 def run_group(args) -> tuple[list[dict], dict]:
     """One strategy on conditions that share a circuit and a seed, all at once (a worker's
     unit of work); the rows, and the moves of the conditions in ``keep``."""
     strategy, circuit, conds, tuning, keep = args
     pipe = circuit.pipe_label
     loads = np.array([c.load_kn * 1e3 for c in conds])
-    plant = Plant(circuit, n=len(conds), supply_pressure=np.array([c.supply_mpa * 1e6 for c in conds]),
-                  x0=np.array([c.x0_mm * 1e-3 for c in conds]), seed=conds[0].seed)
-    plant.run([[Step(0, 0.5, external_force=f)] for f in loads])  # settled under its load ...
+    plant = settled_plant(circuit, [c.supply_mpa * 1e6 for c in conds], [c.x0_mm * 1e-3 for c in conds], loads,
+                          conds[0].seed)  # settled under its load ...
     ctl = _controller(strategy, circuit, tuning, pipe, len(conds))
     results = run_moves(plant, ctl, np.array([c.target_mm * 1e-3 for c in conds]), external_force=loads,
                         rest=1.0)  # ... and watched at rest before the move

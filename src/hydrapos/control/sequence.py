@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.control.compare import BANDS, PRESSURES_MPA, STRATEGIES, _controller, _progress, calibrate_for
+from hydrapos.control.compare import (BANDS, PRESSURES_MPA, STRATEGIES, _controller, _progress, calibrate_for,
+                                      settled_plant)
 from hydrapos.control.loop import run_moves, run_sequence
 from hydrapos.params import Circuit
 from hydrapos.report.figures import pyplot, save
-from hydrapos.sim.plant import Plant, Step
 
 CHAIN_MM = (400.0, 100.0, 800.0, 300.0, 600.0, 150.0)
 LOADS_KN = (0.0, 20.0)
@@ -40,9 +40,7 @@ def run_chain(args) -> list[dict]:
     strategy, circuit, tuning, chain, pressures, loads_kn, rest, in_sequence = args
     conds = list(itertools.product(pressures, loads_kn))
     loads = np.array([f * 1e3 for _, f in conds])
-    plant = Plant(circuit, n=len(conds), supply_pressure=np.array([p * 1e6 for p, _ in conds]),
-                  x0=np.zeros(len(conds)), seed=1)
-    plant.run([[Step(0, 0.5, external_force=f)] for f in loads])  # settled at the stop under its load
+    plant = settled_plant(circuit, [p * 1e6 for p, _ in conds], np.zeros(len(conds)), loads, 1)  # at the stop
     targets = np.array(chain)[:, None] * 1e-3 * np.ones(len(conds))
 
     def fresh():

@@ -294,7 +294,7 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
     its steady part (0.5 s after the command to 0.2 s before it ends, or before the arrival)
     gives the drop below the hold level and the model's mean flow there (the load observer
     compares exactly these two). None with fewer than two such moves."""
-    drops, flows = [], []
+    drops, flows, p_ins, dirs = [], [], [], []
     holds = {}
     for c in closures:
         for m in c.moves:
@@ -312,8 +312,12 @@ def _supply(logs, closures, calibration, pipe, lag_fitted):
             p_in, p_out = log.channels["p_in"][steady], log.channels["p_out"][steady]
             drops.append(hold - float(np.nanmean(p_in)))
             flows.append(float(np.nanmean(model.flow(p_in, p_out))))
+            p_ins.append(float(np.nanmean(p_in)))
+            dirs.append(m.direction)
+    prior = calibration.supply  # its line factors (from the circuit, strokes.self_calibrate)
+    g = (prior.g_extend, prior.g_retract) if prior is not None else (0.0, 0.0)
     try:
-        return fit_supply_points(drops, flows)
+        return fit_supply_points(drops, flows, p_in=p_ins, direction=dirs, g=g)
     except CalibrationError:
         return None
 

@@ -23,11 +23,15 @@ from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
 
 
-def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0) -> dict[int, list[float]]:
-    """Per direction (+1, −1): the stroke error [m] at every sample of its moves, from each
-    move's command to the next move, relative to the error the move started with."""
-    out: dict[int, list[float]] = {1: [], -1: []}
-    settings = EstimatorSettings(delay_on=on, delay_off=off)
+FROM_STOP = -2  # the key of retractions that start at the extended stop (their own start delay)
+
+
+def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
+    """Per direction (+1, −1; ``FROM_STOP`` for retractions from the extended stop): the stroke
+    error [m] at every sample of its moves, from each move's command to the next move, relative
+    to the error the move started with."""
+    out: dict[int, list[float]] = {1: [], -1: [], FROM_STOP: []}
+    settings = replace(base or EstimatorSettings(), delay_on=on, delay_off=off)
     for log in logs:
         x = log.channels["x"]
         est = StrokeEstimator(ext, ret, stroke, x0=float(np.nan_to_num(x[0])), load0=load, settings=settings)
@@ -42,8 +46,19 @@ def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0) -> dict[i
             end = np.flatnonzero(cmd[b:] != 0)
             stop = b + (end[0] if end.size else len(cmd) - b) - 1  # the run-on lasts until the next move
             window = err[a:stop + 1] - err[a - 1]
-            out[int(cmd[a])].extend(window[np.isfinite(window)].tolist())
+            from_stop = cmd[a] < 0 and a > 0 and o["x"][a - 1] >= stroke and _ended_at_stop(cmd, o["flags"], a)
+            out[FROM_STOP if from_stop else int(cmd[a])].extend(window[np.isfinite(window)].tolist())
     return out
+
+
+def _ended_at_stop(cmd: np.ndarray, flags: np.ndarray, a: int) -> bool:
+    """Whether the last move before sample ``a`` ended with the estimator detecting a stop."""
+    moving = np.flatnonzero(cmd[:a] != 0)
+    if not moving.size:
+        return False
+    last = moving[-1]
+    begin = np.flatnonzero(cmd[:last] != cmd[last])
+    return bool((flags[(begin[-1] + 1 if begin.size else 0):a] & 2).any())
 
 
 def _hold_pressure(log: Log) -> float:
@@ -70,11 +85,15 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     by_load = bool(np.ptp(loads) > 5e3)
     if not (by_pressure or by_load):
         found, rms = _identify(logs, calibration, stroke, pipe, max_delay, float(np.mean(loads)))
-        return replace(calibration, delays=found), rms
+        return replace(calibration, delays={**_compression(calibration), **found}), rms
     fits = [_identify([log], calibration, stroke, pipe, max_delay, load) for log, load in zip(logs, loads)]
     p_ref = float(np.mean(pressures)) if by_pressure else 0.0
     delays: dict[str, float] = {}
-    for name in fits[0][0]:
+    for name in [n for n in fits[0][0] if all(n in f[0] for f in fits)]:
+        if name == "delay_on_retract_stop":  # it drifts with the pressure as the other retractions' start
+            slope = delays.get("delay_slope_on_retract", 0.0) * (pressures - p_ref) if by_pressure else 0.0
+            delays[name] = float(np.mean(np.array([f[0][name] for f in fits]) - slope))
+            continue
         columns = {name: np.ones(len(logs))}
         if by_pressure:
             columns[name.replace("delay_", "delay_slope_")] = pressures - p_ref
@@ -89,7 +108,13 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
         delays.update({key: float(c) for key, c in zip(columns, coef)})
     if by_pressure:
         delays["delay_pressure"] = p_ref
-    return replace(calibration, delays=delays), float(max(f[1] for f in fits))
+    return replace(calibration, delays={**_compression(calibration), **delays}), float(max(f[1] for f in fits))
+
+
+def _compression(calibration: Calibration) -> dict[str, float]:
+    """The calibration's chamber compression settings (``calibration.chamber``): kept, and the
+    delays are fitted with them."""
+    return {k: v for k, v in calibration.delays.items() if k.startswith("compression_")}
 
 
 def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: str | None,
@@ -99,30 +124,49 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
         if "x" not in log.channels:
             raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+    base = EstimatorSettings(**_compression(calibration))
+
+    # retractions from the extended stop have their own start delay; their stop delay is the
+    # others' (both end at a rest short of a stop). Where all retractions start there, one for all
+    merge = [False]
 
     def score(grid_on, grid_off):
         table = {}
         for on in grid_on:
             for off in grid_off:
-                errs = _move_errors(logs, ext, ret, stroke, on, off, load)
+                errs = _move_errors(logs, ext, ret, stroke, on, off, load, base)
+                if merge[0]:
+                    errs[-1], errs[FROM_STOP] = errs[FROM_STOP], []
                 table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
         return table
 
     coarse = np.arange(0.0, max_delay + 1e-9, 0.01)
     table = score(coarse, coarse)
+    if not any(np.isfinite(v[-1]) for v in table.values()):
+        merge[0] = True
+        for v in table.values():
+            v[-1], v[FROM_STOP] = v[FROM_STOP], np.nan
     best = {}
-    for d in (1, -1):
+    for d in (1, -1, FROM_STOP):
         scored = {k: v[d] for k, v in table.items() if np.isfinite(v[d])}
         if not scored:
+            if d == FROM_STOP:
+                continue
             raise CalibrationError(f"the logs have no {'extending' if d > 0 else 'retracting'} move short of a stop")
         on0, off0 = min(scored, key=scored.get)
-        fine = score(np.clip(on0 + np.arange(-0.01, 0.0105, 0.001), 0, None),
-                     np.clip(off0 + np.arange(-0.01, 0.0105, 0.001), 0, None))
-        best[d] = min(((k, v[d]) for k, v in fine.items()), key=lambda kv: kv[1])
+        if d == FROM_STOP:  # its start delay alone, with the retractions' stop delay
+            off0 = best[-1][0][1]
+            fine = score(np.clip(on0 + np.arange(-0.02, 0.0205, 0.001), 0, None), [off0])
+        else:
+            fine = score(np.clip(on0 + np.arange(-0.01, 0.0105, 0.001), 0, None),
+                         np.clip(off0 + np.arange(-0.01, 0.0105, 0.001), 0, None))
+        best[d] = min(((k, v[d]) for k, v in fine.items() if np.isfinite(v[d])), key=lambda kv: kv[1])
     (on_e, off_e), rms_e = best[1]
     (on_r, off_r), rms_r = best[-1]
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),
               "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
+    if FROM_STOP in best:
+        delays["delay_on_retract_stop"] = float(best[FROM_STOP][0][0])
     return delays, float(max(rms_e, rms_r))
 
 

@@ -75,7 +75,8 @@ class Calibration:
     models: dict[tuple[str, str], FlowModel]
     source: str = ""
     created: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
-    #: the valve's response identified by ``calibration.delays``: EstimatorSettings field -> s
+    #: EstimatorSettings field -> value: the valve's response identified by ``calibration.delays`` [s, s/Pa,
+    #: s/N], and the filling chamber's compression from the circuit (``calibration.chamber``)
     delays: dict[str, float] = field(default_factory=dict)
     #: the load-independent supply relation (``calibration.supply``), where the data gave one
     supply: SupplyModel | None = None
@@ -113,6 +114,10 @@ class Calibration:
                 meta[f"{name}_ms_per_kn"] = value * 1e3 * 1e3
             elif name == "delay_pressure":
                 meta["delay_pressure_mpa"] = value / 1e6
+            elif name == "compression_modulus":
+                meta["compression_modulus_mpa"] = value / 1e6
+            elif name.startswith("compression_"):
+                meta[name] = value
             else:
                 meta[f"{name}_ms"] = value * 1e3
         doc = {"calibration": meta, "model": rows}
@@ -147,7 +152,7 @@ class Calibration:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")
         meta = doc.get("calibration", {})
         names = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
-        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in names if f"{n}_ms" in meta}
+        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in (*names, "delay_on_retract_stop") if f"{n}_ms" in meta}
         for n in names:
             slope = n.replace("delay_", "delay_slope_")
             if f"{slope}_ms_per_mpa" in meta:
@@ -157,6 +162,11 @@ class Calibration:
                 delays[n] = float(meta[f"{n}_ms_per_kn"]) / 1e6
         if "delay_pressure_mpa" in meta:
             delays["delay_pressure"] = float(meta["delay_pressure_mpa"]) * 1e6
+        if "compression_modulus_mpa" in meta:
+            delays["compression_modulus"] = float(meta["compression_modulus_mpa"]) * 1e6
+        for n in ("compression_air", "compression_share_extend", "compression_share_retract", "compression_release"):
+            if n in meta:
+                delays[n] = float(meta[n])
         from hydrapos.calibration.supply import SupplyModel
 
         supply = SupplyModel.from_table(doc["supply"], str(path)) if "supply" in doc else None

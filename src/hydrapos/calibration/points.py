@@ -15,7 +15,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
-from hydrapos.calibration.supply import describe_supply, fit_supply_points
+from hydrapos.calibration.chamber import compression_settings
+from hydrapos.calibration.supply import describe_supply, fit_supply_points, line_factors
 from hydrapos.io.tables import Points
 from hydrapos.params import Circuit
 
@@ -127,8 +128,10 @@ def calibrate_points(points: Points, circuit: Circuit) -> PointFit:
         })
     supply = None
     if points.supply_drop is not None and np.isfinite(points.supply_drop).sum() >= 2:
-        supply = fit_supply_points(points.supply_drop, points.flow)
-    return PointFit(Calibration(models, source=str(points.path), supply=supply), rows)
+        supply = fit_supply_points(points.supply_drop, points.flow, p_in=points.p_in, direction=points.direction,
+                                   g=line_factors(circuit))
+    return PointFit(Calibration(models, source=str(points.path), delays=compression_settings(circuit), supply=supply),
+                    rows)
 
 
 def format_table(fit: PointFit) -> str:

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
-from hydrapos.calibration.supply import fit_supply_strokes
+from hydrapos.calibration.supply import fit_supply_strokes, line_factors
 from hydrapos.io.tables import Log, Points
 from hydrapos.params import Circuit
 from hydrapos.sim.sensors import moving_average
@@ -247,7 +247,7 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
                                               k_sigma=float(np.nan_to_num(k_sig)),
                                               force_sigma=float(np.nan_to_num(f_sig)), n_points=len(own))
     volumes = [cyl.stroke * models[(pipe, s.direction)].area_in for s in strokes]
-    supply = fit_supply_strokes(strokes, volumes) if len(strokes) >= 2 else None
+    supply = fit_supply_strokes(strokes, volumes, line_factors(circuit)) if len(strokes) >= 2 else None
     cal = Calibration(models, source="self-calibration from full strokes", delays=dict(delays or {}), supply=supply)
     if closures:
         from hydrapos.calibration.closure import fit_closures

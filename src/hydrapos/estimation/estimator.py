@@ -133,6 +133,7 @@ class EstimatorSettings:
     delay_off: float = 0.040
     delay_on_retract: float | None = None
     delay_off_retract: float | None = None
+    delay_on_retract_stop: float | None = None  # a retraction from the extended stop (None: delay_on_retract)
     delay_slope_on: float = 0.0  # s/Pa: each delay's change with the supply pressure ...
     delay_slope_off: float = 0.0
     delay_slope_on_retract: float = 0.0
@@ -142,6 +143,8 @@ class EstimatorSettings:
     delay_load_off_retract: float = 0.0
     supply_a: float = 0.0  # the supply relation d = a·Q + b·Q·|Q| (calibration.supply); 0, 0: no observer
     supply_b: float = 0.0
+    supply_g_extend: float = 0.0  # 1/Pa: the line's flow per piston flow, 1 + g·p_in (calibration.supply)
+    supply_g_retract: float = 0.0
     observe_load: bool = False
     load_step: float = 2e3
     load_max: float = 300e3
@@ -155,6 +158,11 @@ class EstimatorSettings:
     hold_settle: float = 0.6
     hold_memory: float = 30.0
     hold_drift: float = 4.0
+    compression_air: float = 0.0  # the fluid's entrained air at atmospheric pressure (share of volume) ...
+    compression_modulus: float = 0.0  # Pa: ... and its liquid's bulk modulus; 0: no chamber compression
+    compression_share_extend: float = 0.16  # the filling chamber's pressure during a move per hold pressure
+    compression_share_retract: float = 0.87
+    compression_release: float = 0.5  # the share of the compressed volume that expands into the run-on
 
 
 #: kernel parameter column -> the EstimatorSettings field it holds (the same for every cylinder);
@@ -165,11 +173,13 @@ SETTING_COLUMNS = {
     EK.STOP_SIGMA: "stop_sigma", EK.STOP_HOLD: "stop_hold", EK.DELAY_ON_E: "delay_on", EK.DELAY_OFF_E: "delay_off",
     EK.SLOPE_ON_E: "delay_slope_on", EK.SLOPE_OFF_E: "delay_slope_off", EK.SLOPE_ON_R: "delay_slope_on_retract",
     EK.SLOPE_OFF_R: "delay_slope_off_retract", EK.DELAY_P_REF: "delay_pressure", EK.SUP_A: "supply_a",
-    EK.SUP_B: "supply_b", EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
+    EK.SUP_B: "supply_b", EK.SUP_G_E: "supply_g_extend", EK.SUP_G_R: "supply_g_retract", EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
     EK.LOAD_FRAC: "load_fraction", EK.LOAD_MIN_TIME: "load_min_time", EK.LOAD_SIGMA: "load_sigma",
     EK.SUP_ERR: "supply_error", EK.SUP_DROP_ERR: "supply_drop_error", EK.TAU_HOLD: "tau_hold",
     EK.HOLD_SETTLE: "hold_settle", EK.LOAD_OFF_E: "delay_load_off",
     EK.LOAD_OFF_R: "delay_load_off_retract", EK.HOLD_MEMORY: "hold_memory", EK.HOLD_DRIFT: "hold_drift",
+    EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
+    EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
 }
 
 
@@ -223,6 +233,7 @@ class StrokeEstimator:
             self.prm[:, column] = getattr(st, name)
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
+        self.prm[:, EK.DELAY_ON_RS] = self.prm[:, EK.DELAY_ON_R] if st.delay_on_retract_stop is None else st.delay_on_retract_stop
         self.prm[:, EK.LOAD_MIN_TIME_R] = (st.load_min_time if st.load_min_time_retract is None
                                            else st.load_min_time_retract)
         self.state = np.zeros((self.n, EK.N_STATE))
@@ -256,7 +267,7 @@ class StrokeEstimator:
             elif np.isfinite(sup.rms_error_pct):
                 err = sup.rms_error_pct / 100.0
             settings = replace(settings, supply_a=sup.a, supply_b=sup.b, supply_error=max(err, 0.003),
-                               supply_drop_error=drop_err)
+                               supply_drop_error=drop_err, supply_g_extend=sup.g_extend, supply_g_retract=sup.g_retract)
         return cls(ext, ret, stroke, settings=settings, **kw)
 
     def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:

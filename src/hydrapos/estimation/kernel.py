@@ -18,8 +18,10 @@ from numba import njit
  STOP_FRAC, STOP_MIN_DROP, STOP_MIN_TIME, STOP_SIGMA, STOP_HOLD, DELAY_ON_E, DELAY_OFF_E, DELAY_ON_R,
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
- LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R) = range(46)
-N_PARAM = 46
+ LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
+ SHARE_R, RELEASE) = range(54)
+N_PARAM = 54
+P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
  CMD_RAW, T_CHANGE, LOAD, T_SNAP, N_HOLD, S_MOVE, D_LEVEL,
@@ -167,6 +169,26 @@ def _mean_step(x, mean, n, gain, fvar):
     return mean + w * (x - mean), n, w, w
 
 
+@njit(cache=True, inline="always")
+def _compression(d, x, stroke, p_hold, load, air, modulus, share_e, share_r, area_e):
+    """How far [m] a move in direction ``d`` starts short (and, times the release share, runs on)
+    for the compression of its filling chamber's fluid: the chamber's length (the rod-less one
+    is x long, the rod one stroke - x) times the fluid's relative volume change from the rest
+    pressure to the moving one, share·p_hold. The emulsion's entrained air (``air`` of its
+    volume at atmospheric pressure, compressed isothermally) and its liquid (bulk modulus
+    ``modulus``), as the simulator's fluid. At rest the rod chamber is open to the return (0
+    gauge) and the rod-less chamber locked by the check valve, holding a load that pushes the
+    rod in (its air already compressed by it)."""
+    if d > 0.0:
+        length, p_ch, p_rest = x, share_e * p_hold, max(load, 0.0) / area_e
+    else:
+        length, p_ch, p_rest = stroke - x, share_r * p_hold, 0.0
+    if p_ch <= p_rest:
+        return 0.0
+    dv = air * P_ATM * (1.0 / (p_rest + P_ATM) - 1.0 / (p_ch + P_ATM)) + (p_ch - p_rest) / modulus
+    return dv * length
+
+
 def _make_run(observer):
     """The loop, compiled with the load observer's code (``observer`` True; it runs for the
     cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the
@@ -211,10 +233,13 @@ def _make_run(observer):
             frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
             min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
             on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+            on_rs0 = pr[DELAY_ON_RS]
             s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
             p_ref = pr[DELAY_P_REF]
             g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
             sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
+            sup_g_e, sup_g_r = pr[SUP_G_E], pr[SUP_G_R]
+            air, modulus, share_e, share_r, release = pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[RELEASE]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
             var0 = load_sig * load_sig
@@ -256,7 +281,9 @@ def _make_run(observer):
                     load_at_rest = load if raw == 0.0 else 0.0
                     on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
-                    on_r = max(on_r0 + s_on_r * dp_ref, 0.0)
+                    # a retraction from the extended stop starts later: reaching the stop filled the
+                    # rod-less chamber to the supply pressure, and the check valve locked it there
+                    on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if c == 0.0:
                         if t - t_change >= (on_e if raw > 0.0 else on_r):
@@ -297,6 +324,16 @@ def _make_run(observer):
                         for e in (E_EXT - KM, E_RET - KM):
                             _carry(st, e, rho, rho * rho * st[KP + (N_KF + 1) * e] + (1.0 - rho * rho))
                         st[HOLD_AT_MOVE] = p_hold
+                    if modulus > 0.0:
+                        # the filling chamber's fluid is compressed from its rest pressure to the moving
+                        # one before the piston follows; after the valve closes part of it expands
+                        # into the run-on (_compression)
+                        p_h = p_hold if have_hold > 0.0 else 0.0
+                        if c != 0.0 and at_stop == 0.0:
+                            x += c * release * _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
+                        if c_new != 0.0:
+                            x -= c_new * _compression(c_new, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
+                        x = min(max(x, 0.0), stroke)
                     c = c_new
                     t_move = 0.0
                     s_move = 0.0
@@ -384,7 +421,11 @@ def _make_run(observer):
                                     t_snap = 0.0
                                 # the filtered drop: the relation is concave, so noise on an
                                 # instantaneous drop would bias its flow low (0.5 % at 0.1 MPa)
-                                q_s = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
+                                q_line = 2.0 * d_slow / (sup_a + math.sqrt(sup_a * sup_a + 4.0 * sup_b * max(d_slow, 0.0)))
+                                # the line carries the fluid denser than the chamber: its flow per
+                                # piston flow is 1 + g·p_in (calibration/supply.py)
+                                line = 1.0 + (sup_g_e if c > 0.0 else sup_g_r) * pi
+                                q_s = q_line / line
                                 if c > 0.0:
                                     gain = (ain_e * pi - aout_e * po - f_e - load) / (n_e * q)
                                 else:
@@ -401,7 +442,7 @@ def _make_run(observer):
                                 # error err of q_s moves the load by -gain·q_s·err, err² = rel² + abs²/d²,
                                 # much more at 30 than at 5 MPa, where a load matters less to the flow)
                                 err = math.sqrt(sup_err * sup_err + drop_err * drop_err / max(d_slow, drop_err) ** 2)
-                                st[S_SENS] = -gain / (sup_a + 2.0 * sup_b * q_s)
+                                st[S_SENS] = -gain / ((sup_a + 2.0 * sup_b * q_line) * line)
                                 st[KH + 2] = -gain * q_s * err if c > 0.0 else 0.0
                                 st[KH + 3] = 0.0 if c > 0.0 else -gain * q_s * err
                                 new = _posterior(st, st[ACC_N], st[ACC_S], st[ACC_SS], dt, var0, False)

@@ -23,18 +23,22 @@ from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
 
 
-FROM_STOP = -2  # the key of retractions that start at the extended stop (their own start delay)
+AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts at it
+FROM_STOP = {1: 2, -1: -2}  # the keys of the moves that start at a stop (their own start delay), by direction
 
 
 def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
-    """Per direction (+1, −1; ``FROM_STOP`` for retractions from the extended stop): the stroke
+    """Per direction (+1, −1; ``FROM_STOP`` for the moves that start at a stop): the stroke
     error [m] at every sample of its moves, from each move's command to the next move, relative
     to the error the move started with."""
-    out: dict[int, list[float]] = {1: [], -1: [], FROM_STOP: []}
+    out: dict[int, list[float]] = {1: [], -1: [], 2: [], -2: []}
     settings = replace(base or EstimatorSettings(), delay_on=on, delay_off=off)
     for log in logs:
         x = log.channels["x"]
-        est = StrokeEstimator(ext, ret, stroke, x0=float(np.nan_to_num(x[0])), load0=load, settings=settings)
+        x0 = float(np.nan_to_num(x[0]))
+        if min(x0, stroke - x0) < AT_STOP:  # the log starts at a stop (the sensor's reading is noisy)
+            x0 = 0.0 if x0 < stroke / 2 else stroke
+        est = StrokeEstimator(ext, ret, stroke, x0=x0, load0=load, settings=settings)
         o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
         err = o["x"] - x
         cmd = log.valve_cmd
@@ -46,16 +50,19 @@ def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None
             end = np.flatnonzero(cmd[b:] != 0)
             stop = b + (end[0] if end.size else len(cmd) - b) - 1  # the run-on lasts until the next move
             window = err[a:stop + 1] - err[a - 1]
-            from_stop = cmd[a] < 0 and a > 0 and o["x"][a - 1] >= stroke and _ended_at_stop(cmd, o["flags"], a)
-            out[FROM_STOP if from_stop else int(cmd[a])].extend(window[np.isfinite(window)].tolist())
+            d = int(cmd[a])
+            at_end = o["x"][a - 1] >= stroke if d < 0 else o["x"][a - 1] <= 0.0
+            from_stop = a > 0 and at_end and _ended_at_stop(cmd, o["flags"], a, x0, stroke)
+            out[FROM_STOP[d] if from_stop else d].extend(window[np.isfinite(window)].tolist())
     return out
 
 
-def _ended_at_stop(cmd: np.ndarray, flags: np.ndarray, a: int) -> bool:
-    """Whether the last move before sample ``a`` ended with the estimator detecting a stop."""
+def _ended_at_stop(cmd: np.ndarray, flags: np.ndarray, a: int, x0: float, stroke: float) -> bool:
+    """Whether the piston rests at a stop at sample ``a`` as the estimator sees it: the last move
+    before it ended with a detected stop, or there was none and the log starts at a stop."""
     moving = np.flatnonzero(cmd[:a] != 0)
     if not moving.size:
-        return False
+        return bool(np.nan_to_num(x0) <= 0.0 or x0 >= stroke)
     last = moving[-1]
     begin = np.flatnonzero(cmd[:last] != cmd[last])
     return bool((flags[(begin[-1] + 1 if begin.size else 0):a] & 2).any())
@@ -90,8 +97,9 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     p_ref = float(np.mean(pressures)) if by_pressure else 0.0
     delays: dict[str, float] = {}
     for name in [n for n in fits[0][0] if all(n in f[0] for f in fits)]:
-        if name == "delay_on_retract_stop":  # it drifts with the pressure as the other retractions' start
-            slope = delays.get("delay_slope_on_retract", 0.0) * (pressures - p_ref) if by_pressure else 0.0
+        if name in ("delay_on_stop", "delay_on_retract_stop"):  # drifts with the pressure as the others' start
+            slope = delays.get(name.replace("delay_on", "delay_slope_on").replace("_stop", ""), 0.0) * (
+                pressures - p_ref) if by_pressure else 0.0
             delays[name] = float(np.mean(np.array([f[0][name] for f in fits]) - slope))
             continue
         columns = {name: np.ones(len(logs))}
@@ -126,36 +134,37 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
     base = EstimatorSettings(**_compression(calibration))
 
-    # retractions from the extended stop have their own start delay; their stop delay is the
-    # others' (both end at a rest short of a stop). Where all retractions start there, one for all
-    merge = [False]
+    # moves from a stop have their own start delay; their stop delay is their direction's (all
+    # end at a rest short of a stop). Where all of a direction's moves start at a stop, one for all
+    merge: list[int] = []
 
     def score(grid_on, grid_off):
         table = {}
         for on in grid_on:
             for off in grid_off:
                 errs = _move_errors(logs, ext, ret, stroke, on, off, load, base)
-                if merge[0]:
-                    errs[-1], errs[FROM_STOP] = errs[FROM_STOP], []
+                for d in merge:
+                    errs[d], errs[FROM_STOP[d]] = errs[FROM_STOP[d]], []
                 table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
         return table
 
     coarse = np.arange(0.0, max_delay + 1e-9, 0.01)
     table = score(coarse, coarse)
-    if not any(np.isfinite(v[-1]) for v in table.values()):
-        merge[0] = True
-        for v in table.values():
-            v[-1], v[FROM_STOP] = v[FROM_STOP], np.nan
+    for d in (1, -1):
+        if not any(np.isfinite(v[d]) for v in table.values()):
+            merge.append(d)
+            for v in table.values():
+                v[d], v[FROM_STOP[d]] = v[FROM_STOP[d]], np.nan
     best = {}
-    for d in (1, -1, FROM_STOP):
+    for d in (1, -1, 2, -2):
         scored = {k: v[d] for k, v in table.items() if np.isfinite(v[d])}
         if not scored:
-            if d == FROM_STOP:
+            if abs(d) == 2:
                 continue
             raise CalibrationError(f"the logs have no {'extending' if d > 0 else 'retracting'} move short of a stop")
         on0, off0 = min(scored, key=scored.get)
-        if d == FROM_STOP:  # its start delay alone, with the retractions' stop delay
-            off0 = best[-1][0][1]
+        if abs(d) == 2:  # its start delay alone, with its direction's stop delay
+            off0 = best[d // 2][0][1]
             fine = score(np.clip(on0 + np.arange(-0.02, 0.0205, 0.001), 0, None), [off0])
         else:
             fine = score(np.clip(on0 + np.arange(-0.01, 0.0105, 0.001), 0, None),
@@ -165,8 +174,9 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     (on_r, off_r), rms_r = best[-1]
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),
               "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
-    if FROM_STOP in best:
-        delays["delay_on_retract_stop"] = float(best[FROM_STOP][0][0])
+    for d, name in ((2, "delay_on_stop"), (-2, "delay_on_retract_stop")):
+        if d in best:
+            delays[name] = float(best[d][0][0])
     return delays, float(max(rms_e, rms_r))
 
 

@@ -184,8 +184,7 @@ class PressureBased(_CutOff):
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
-            self.estimator.state[:, EK.X] = x0
-            self.estimator.state[:, EK.SIG] = 0.0
+            self.estimator.place(x0)
         super().start(target, x0, t0)
 
     def believed_position(self) -> np.ndarray:

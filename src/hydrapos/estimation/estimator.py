@@ -134,6 +134,7 @@ class EstimatorSettings:
     delay_on_retract: float | None = None
     delay_off_retract: float | None = None
     delay_on_retract_stop: float | None = None  # a retraction from the extended stop (None: delay_on_retract)
+    delay_on_stop: float | None = None  # an extension from the retracted stop (None: delay_on)
     delay_slope_on: float = 0.0  # s/Pa: each delay's change with the supply pressure ...
     delay_slope_off: float = 0.0
     delay_slope_on_retract: float = 0.0
@@ -234,10 +235,11 @@ class StrokeEstimator:
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
         self.prm[:, EK.DELAY_ON_RS] = self.prm[:, EK.DELAY_ON_R] if st.delay_on_retract_stop is None else st.delay_on_retract_stop
+        self.prm[:, EK.DELAY_ON_ES] = st.delay_on if st.delay_on_stop is None else st.delay_on_stop
         self.prm[:, EK.LOAD_MIN_TIME_R] = (st.load_min_time if st.load_min_time_retract is None
                                            else st.load_min_time_retract)
         self.state = np.zeros((self.n, EK.N_STATE))
-        self.state[:, EK.X] = np.broadcast_to(x0, (self.n,))
+        self.place(x0)
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
         self.state[:, EK.LOAD] = self.state[:, EK.LOAD_PRIOR] = np.broadcast_to(load0, (self.n,))
         # no command has changed yet: a valve that closed before the first sample is no reason to
@@ -245,6 +247,14 @@ class StrokeEstimator:
         # left out wherever the clock starts at 0)
         self.state[:, EK.T_CHANGE] = -np.inf
         self.samples_seen = 0
+
+    def place(self, x0) -> None:
+        """Say where the pistons are [m] (N,): the estimate, with no uncertainty; a piston at 0
+        or at the stroke rests at its stop (its next move starts as a move from the stop does)."""
+        x0 = np.broadcast_to(np.asarray(x0, dtype=float), (self.n,))
+        self.state[:, EK.X] = x0
+        self.state[:, EK.SIG] = 0.0
+        self.state[:, EK.AT_STOP] = (x0 <= 0.0) | (x0 >= self.prm[:, EK.STROKE])
 
     @classmethod
     def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None, **kw):

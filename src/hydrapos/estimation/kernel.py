@@ -19,8 +19,8 @@ from numba import njit
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE) = range(54)
-N_PARAM = 54
+ SHARE_R, RELEASE, DELAY_ON_ES) = range(55)
+N_PARAM = 55
 P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
@@ -233,7 +233,7 @@ def _make_run(observer):
             frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
             min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
             on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
-            on_rs0 = pr[DELAY_ON_RS]
+            on_rs0, on_es0 = pr[DELAY_ON_RS], pr[DELAY_ON_ES]
             s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
             p_ref = pr[DELAY_P_REF]
             g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
@@ -279,10 +279,11 @@ def _make_run(observer):
                     # retraction -> extension at 5.5 and 31.5 MPa, 0 and 20 kN: within 2 ms)
                     dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
                     load_at_rest = load if raw == 0.0 else 0.0
-                    on_e = max(on_e0 + s_on_e * dp_ref, 0.0)
+                    on_e = max((on_es0 if at_stop > 0.0 and x <= 0.0 else on_e0) + s_on_e * dp_ref, 0.0)
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
-                    # a retraction from the extended stop starts later: reaching the stop filled the
-                    # rod-less chamber to the supply pressure, and the check valve locked it there
+                    # a move from a stop starts apart: reaching the extended stop filled the rod-less
+                    # chamber to the supply pressure, and the check valve locked it there; at the
+                    # retracted stop the rod-less chamber is no longer than its dead volume
                     on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if c == 0.0:

@@ -209,7 +209,10 @@ class PressureBased(_CutOff):
         load = self.estimator.state[:, EK.LOAD]
         slope = np.where(self.direction >= 0, self.run_on_per_load[0], self.run_on_per_load[1])
         run_on = np.where(self.direction >= 0, self.run_on[0], self.run_on[1]) + slope * load
-        return (self._x + self._v * np.maximum(run_on, 0.0) - self.target) * self.direction >= 0.0
+        # and the filling chamber's fluid expands into the run-on (the estimator's compression model)
+        release = EK.release_at(self.estimator.prm, self.estimator.state, self.direction.astype(float),
+                                np.asarray(self.target, dtype=float))
+        return (self._x + self._v * np.maximum(run_on, 0.0) + release - self.target) * self.direction >= 0.0
 
 
 class SensorFeedback(_CutOff):

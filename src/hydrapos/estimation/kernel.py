@@ -189,6 +189,21 @@ def _compression(d, x, stroke, p_hold, load, air, modulus, share_e, share_r, are
     return dv * length
 
 
+@njit(cache=True)
+def release_at(prm, state, direction, target):
+    """Per cylinder, how far [m] the filling chamber's expansion will carry a move in
+    ``direction`` past the valve-off if it ends at ``target`` (what the estimator adds there)."""
+    n = prm.shape[0]
+    out = np.zeros(n)
+    for j in range(n):
+        pr, st = prm[j], state[j]
+        if pr[MODULUS] > 0.0 and direction[j] != 0.0:
+            out[j] = direction[j] * pr[RELEASE] * _compression(
+                direction[j], min(max(target[j], 0.0), pr[STROKE]), pr[STROKE], st[P_HOLD] if st[HAVE_HOLD] > 0.0 else 0.0,
+                st[LOAD], pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[AIN_E])
+    return out
+
+
 def _make_run(observer):
     """The loop, compiled with the load observer's code (``observer`` True; it runs for the
     cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the

@@ -133,8 +133,8 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
     alone and keeping the sensor log's delays."""
     from hydrapos.experiments.paper import SWEEP_SCHEDULE
 
-    runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE)[0]
-            for i, p in enumerate((5.0, 12.0, 20.0, 31.0))]
+    runs = [Plant(circuit, supply_pressure=p * 1e6, seed=40 + i).run(SWEEP_SCHEDULE * 2)[0]
+            for i, p in enumerate((5.0, 9.0, 12.0, 16.0, 20.0, 25.0, 28.0, 31.0))]
     cal = calibrate_points(points_from_logs([r.as_log() for r in runs], circuit, pipe), circuit).calibration
     train = Plant(circuit, supply_pressure=18e6, seed=9).run(TRAINING)[0].as_log()
     loaded = Plant(circuit, supply_pressure=18e6, seed=10).run(

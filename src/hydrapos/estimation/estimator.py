@@ -152,6 +152,7 @@ class EstimatorSettings:
     load_fraction: float = 0.6
     load_min_time: float = 0.15
     load_min_time_retract: float | None = 0.5
+    load_min_time_mid: float = 0.8  # s: the evidence of a move from mid-stroke starts no earlier (its chamber fills longer)
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -180,7 +181,7 @@ SETTING_COLUMNS = {
     EK.HOLD_SETTLE: "hold_settle", EK.LOAD_OFF_E: "delay_load_off",
     EK.LOAD_OFF_R: "delay_load_off_retract", EK.HOLD_MEMORY: "hold_memory", EK.HOLD_DRIFT: "hold_drift",
     EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
-    EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
+    EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release", EK.LOAD_MIN_TIME_MID: "load_min_time_mid",
 }
 
 

@@ -19,8 +19,8 @@ from numba import njit
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE, DELAY_ON_ES) = range(55)
-N_PARAM = 55
+ SHARE_R, RELEASE, DELAY_ON_ES, LOAD_MIN_TIME_MID) = range(56)
+N_PARAM = 56
 P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
@@ -32,7 +32,8 @@ P_ATM = 101325.0
 # and the latest sample's sensitivity of the load it implies to each state (H; the load's own is 1)
 N_KF = 4
 KM, KP, KH = 41, 41 + N_KF, 41 + N_KF + N_KF * N_KF
-N_STATE = KH + N_KF
+MOVE_FROM_STOP = KH + N_KF  # whether the current move started at a stop (1) or from mid-stroke (0)
+N_STATE = MOVE_FROM_STOP + 1
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
 S_SENS = KH + 1
@@ -361,6 +362,7 @@ def _make_run(observer):
                     d_peak = 0.0
                     t_below = 0.0
                     if c != 0.0:
+                        st[MOVE_FROM_STOP] = at_stop
                         at_stop = 0.0
                         if have_hold > 0.0:
                             p_filt = p_hold
@@ -416,6 +418,8 @@ def _make_run(observer):
                             if observe:
                                 d_lvl += gain_l[i] * (d - d_lvl)
                                 load_t0 = load_t0_e if c > 0.0 else load_t0_r
+                                if st[MOVE_FROM_STOP] == 0.0:  # from mid-stroke the chamber fills for longer
+                                    load_t0 = max(load_t0, pr[LOAD_MIN_TIME_MID])
                                 if t_move > LEVEL_FROM:
                                     d_level = max(d_level, d_lvl)
                                 ready = (raw == c) & (t_move > load_t0)

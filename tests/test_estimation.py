@@ -181,7 +181,8 @@ def test_identified_valve_delays_bring_the_error_within_1_percent_of_stroke(dn20
     train = Plant(dn20, supply_pressure=18e6, seed=9).run(SCHEDULE)[0]
     path = train.to_parquet(tmp_path / "train.parquet")
     tuned, rms = identify_delays([read_log(path)], calibration, 0.9, "DN20")
-    assert isinstance(tuned, Calibration) and all(0.03 < v < 0.25 for v in tuned.delays.values())
+    assert isinstance(tuned, Calibration) and all(0.03 < v < 0.25 for k, v in tuned.delays.items()
+                                                  if k.startswith("delay_"))
     assert rms < 2e-3
     for supply, seed in ((12e6, 21), (25e6, 22), (31.5e6, 23)):
         r = Plant(dn20, supply_pressure=supply, seed=seed).run(

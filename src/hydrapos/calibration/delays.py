@@ -162,14 +162,18 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
             if abs(d) == 2:
                 continue
             raise CalibrationError(f"the logs have no {'extending' if d > 0 else 'retracting'} move short of a stop")
-        on0, off0 = min(scored, key=scored.get)
+        key0 = min(scored, key=scored.get)
+        on0, off0 = key0
         if abs(d) == 2:  # its start delay alone, with its direction's stop delay
             off0 = best[d // 2][0][1]
             fine = score(np.clip(on0 + np.arange(-0.02, 0.0205, 0.001), 0, None), [off0])
         else:
             fine = score(np.clip(on0 + np.arange(-0.01, 0.0105, 0.001), 0, None),
                          np.clip(off0 + np.arange(-0.01, 0.0105, 0.001), 0, None))
-        best[d] = min(((k, v[d]) for k, v in fine.items() if np.isfinite(v[d])), key=lambda kv: kv[1])
+        # a move's group follows where the estimator sees it start, which the delays can change:
+        # where the fine grid leaves a group empty, the coarse grid's best stands
+        found = [(k, v[d]) for k, v in fine.items() if np.isfinite(v[d])]
+        best[d] = min(found, key=lambda kv: kv[1]) if found else (key0, scored[key0])
     (on_e, off_e), rms_e = best[1]
     (on_r, off_r), rms_r = best[-1]
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),

@@ -274,8 +274,9 @@ def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
     (no calibration saw it), 800 -> 300 mm at 20 MPa. The run-on grows with a load that helps a
     retraction (DN20 at 18 MPa: 47 -> 92 ms from 0 to 15 kN), and with stop delays identified from
     an unloaded sensor log alone the estimate ends 14 mm short of the piston (measured); with the
-    stop delays as lines in the load, from a second log at 15 kN, 9 mm (measured; the rest is not
-    traced: the start delay's change with the load, left constant, is a candidate)."""
+    stop delays as lines in the load, from a second log at 15 kN, within 0.1 mm (measured; 9 mm
+    short before the filling chamber's compression and the start delays by where a move starts
+    from were modelled)."""
     import dataclasses
 
     from hydrapos.control import run_moves
@@ -292,4 +293,4 @@ def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
         r = run_moves(plant, ctl, 0.3, external_force=20e3, rest=1.0)[0]
         left[name] = float(ctl.estimator.x[0] - r.final)  # > 0: the estimate ended short (above the piston)
     assert left["unloaded log"] > 10e-3
-    assert 0.0 < left["load lines"] < left["unloaded log"] - 4e-3
+    assert abs(left["load lines"]) < 2e-3

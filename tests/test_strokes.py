@@ -102,7 +102,8 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
     out, err = capsys.readouterr()
     assert code == 0, err
     kept = Calibration.load(tmp_path / "kept.toml")
-    assert kept.delays == pytest.approx(delays) and "delays kept" in kept.source
+    assert {k: kept.delays[k] for k in delays} == pytest.approx(delays) and "delays kept" in kept.source
+    assert set(kept.delays) - set(delays) == {k for k in kept.delays if k.startswith("compression_")}  # the circuit's
     for args in (["--self", "--delays-from", str(tmp_path / "none.toml")], ["--delays-from", str(tmp_path / "sensor.toml")]):
         code = main(["calibrate", "logs", *paths, "--pipe", "DN20", *args])
         _, err = capsys.readouterr()

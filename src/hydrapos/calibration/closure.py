@@ -258,6 +258,7 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         new_models[(m.pipe, d)] = replace(m, form="orifice", exponent=0.5, k=p["k"][d], force=p["F"][d],
                                           k_sigma=p["k"][d] * sigma[j], force_sigma=1e3 * sigma[2 + j], n_points=n)
     new_delays = dict(delays) if keep_delays else {
+        **{k: v for k, v in delays.items() if k.startswith("compression_")},
         "delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
         "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
     source = ((calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"

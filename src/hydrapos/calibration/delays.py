@@ -24,11 +24,14 @@ from hydrapos.io.tables import Log
 
 
 AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts at it
-FROM_STOP = {1: 2, -1: -2}  # the keys of the moves that start at a stop (their own start delay), by direction
+# the keys of the moves with a start delay of their own, by direction: a retraction from the
+# extended stop, an extension whose rod-less chamber is not drained (all but those after a
+# retraction from mid-stroke)
+FROM_STOP = {1: 2, -1: -2}
 
 
 def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
-    """Per direction (+1, −1; ``FROM_STOP`` for the moves that start at a stop): the stroke
+    """Per direction (+1, −1; ``FROM_STOP`` for the moves with a start of their own): the stroke
     error [m] at every sample of its moves, from each move's command to the next move, relative
     to the error the move started with."""
     out: dict[int, list[float]] = {1: [], -1: [], 2: [], -2: []}
@@ -53,6 +56,10 @@ def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None
             d = int(cmd[a])
             at_end = o["x"][a - 1] >= stroke if d < 0 else o["x"][a - 1] <= 0.0
             from_stop = a > 0 and at_end and _ended_at_stop(cmd, o["flags"], a, x0, stroke)
+            if d > 0:  # an extension starts apart unless it follows a retraction from mid-stroke (its
+                # rod-less chamber drained) after a rest
+                last = cmd[:a][cmd[:a] != 0]
+                from_stop = from_stop or not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
             out[FROM_STOP[d] if from_stop else d].extend(window[np.isfinite(window)].tolist())
     return out
 
@@ -97,7 +104,7 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     p_ref = float(np.mean(pressures)) if by_pressure else 0.0
     delays: dict[str, float] = {}
     for name in [n for n in fits[0][0] if all(n in f[0] for f in fits)]:
-        if name in ("delay_on_stop", "delay_on_retract_stop"):  # drifts with the pressure as the others' start
+        if name in ("delay_on_undrained", "delay_on_retract_stop"):  # drifts with the pressure as the others' start
             slope = delays.get(name.replace("delay_on", "delay_slope_on").replace("_stop", ""), 0.0) * (
                 pressures - p_ref) if by_pressure else 0.0
             delays[name] = float(np.mean(np.array([f[0][name] for f in fits]) - slope))
@@ -134,8 +141,8 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
     base = EstimatorSettings(**_compression(calibration))
 
-    # moves from a stop have their own start delay; their stop delay is their direction's (all
-    # end at a rest short of a stop). Where all of a direction's moves start at a stop, one for all
+    # the moves of FROM_STOP have their own start delay; their stop delay is their direction's
+    # (all end at a rest short of a stop). Where a direction has no other moves, one for all
     merge: list[int] = []
 
     def score(grid_on, grid_off):
@@ -178,7 +185,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     (on_r, off_r), rms_r = best[-1]
     delays = {"delay_on": float(on_e), "delay_off": float(off_e),
               "delay_on_retract": float(on_r), "delay_off_retract": float(off_r)}
-    for d, name in ((2, "delay_on_stop"), (-2, "delay_on_retract_stop")):
+    for d, name in ((2, "delay_on_undrained"), (-2, "delay_on_retract_stop")):
         if d in best:
             delays[name] = float(best[d][0][0])
     return delays, float(max(rms_e, rms_r))

@@ -152,7 +152,7 @@ class Calibration:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")
         meta = doc.get("calibration", {})
         names = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
-        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in (*names, "delay_on_stop", "delay_on_retract_stop") if f"{n}_ms" in meta}
+        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in (*names, "delay_on_undrained", "delay_on_retract_stop") if f"{n}_ms" in meta}
         for n in names:
             slope = n.replace("delay_", "delay_slope_")
             if f"{slope}_ms_per_mpa" in meta:

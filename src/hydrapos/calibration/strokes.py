@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from hydrapos.calibration.chamber import compression_settings
 from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
 from hydrapos.calibration.supply import fit_supply_strokes, line_factors
 from hydrapos.io.tables import Log, Points
@@ -248,7 +249,9 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
                                               force_sigma=float(np.nan_to_num(f_sig)), n_points=len(own))
     volumes = [cyl.stroke * models[(pipe, s.direction)].area_in for s in strokes]
     supply = fit_supply_strokes(strokes, volumes, line_factors(circuit)) if len(strokes) >= 2 else None
-    cal = Calibration(models, source="self-calibration from full strokes", delays=dict(delays or {}), supply=supply)
+    # the filling chamber's compression from the circuit, as the operating points' calibration has it
+    cal = Calibration(models, source="self-calibration from full strokes",
+                      delays={**compression_settings(circuit), **(delays or {})}, supply=supply)
     if closures:
         from hydrapos.calibration.closure import fit_closures
 

@@ -78,11 +78,12 @@ class EstimatorSettings:
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
       (``load_min_time`` 0.15 s past its start extending, ``load_min_time_retract`` 0.5 s
-      retracting, None: as extending. While the hoses fill the supply relation and the model
-      disagree: on DN20 extending by less than 5 % from 0.3 s on (0.2 s at 25 MPa), retracting
-      by up to 2.6 times until 0.5 s, as the check valve's pilot lifts; the times were chosen
-      by the stroke error of held-out runs in open and closed loop, docs/estimation.md. No
-      command pending; the filtered supply drop above ``load_fraction`` 0.6 of its level, so
+      retracting, None: as extending; a move from mid-stroke not before ``load_min_time_mid``
+      0.4 s, its chamber's fluid compressing for longer. While the hoses fill the supply
+      relation and the model disagree: on DN20 extending by less than 5 % from 0.3 s on (0.2
+      s at 25 MPa), retracting by up to 2.6 times until 0.5 s, as the check valve's pilot
+      lifts; the times were chosen by the stroke error of held-out runs in open and closed
+      loop, docs/estimation.md. No command pending; the filtered supply drop above ``load_fraction`` 0.6 of its level, so
       not running into a stop; the level is the peak of the drop filtered over 0.2 s, from
       0.5 s into the move) each sample gives the load at which the cylinder
       model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
@@ -134,7 +135,10 @@ class EstimatorSettings:
     delay_on_retract: float | None = None
     delay_off_retract: float | None = None
     delay_on_retract_stop: float | None = None  # a retraction from the extended stop (None: delay_on_retract)
-    delay_on_stop: float | None = None  # an extension from the retracted stop (None: delay_on)
+    # an extension whose rod-less chamber is not drained: from the retracted stop, after an
+    # extension, at a reversal or before any move (None: delay_on, which is then after a
+    # retraction from mid-stroke only)
+    delay_on_undrained: float | None = None
     delay_slope_on: float = 0.0  # s/Pa: each delay's change with the supply pressure ...
     delay_slope_off: float = 0.0
     delay_slope_on_retract: float = 0.0
@@ -152,7 +156,7 @@ class EstimatorSettings:
     load_fraction: float = 0.6
     load_min_time: float = 0.15
     load_min_time_retract: float | None = 0.5
-    load_min_time_mid: float = 0.8  # s: the evidence of a move from mid-stroke starts no earlier (its chamber fills longer)
+    load_min_time_mid: float = 0.4  # s: the evidence of a move from mid-stroke starts no earlier (its chamber fills longer)
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -236,7 +240,7 @@ class StrokeEstimator:
         self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
         self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
         self.prm[:, EK.DELAY_ON_RS] = self.prm[:, EK.DELAY_ON_R] if st.delay_on_retract_stop is None else st.delay_on_retract_stop
-        self.prm[:, EK.DELAY_ON_ES] = st.delay_on if st.delay_on_stop is None else st.delay_on_stop
+        self.prm[:, EK.DELAY_ON_EU] = st.delay_on if st.delay_on_undrained is None else st.delay_on_undrained
         self.prm[:, EK.LOAD_MIN_TIME_R] = (st.load_min_time if st.load_min_time_retract is None
                                            else st.load_min_time_retract)
         self.state = np.zeros((self.n, EK.N_STATE))

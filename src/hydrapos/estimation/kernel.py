@@ -19,7 +19,7 @@ from numba import njit
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE, DELAY_ON_ES, LOAD_MIN_TIME_MID) = range(56)
+ SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID) = range(56)
 N_PARAM = 56
 P_ATM = 101325.0
 # state columns
@@ -33,7 +33,12 @@ P_ATM = 101325.0
 N_KF = 4
 KM, KP, KH = 41, 41 + N_KF, 41 + N_KF + N_KF * N_KF
 MOVE_FROM_STOP = KH + N_KF  # whether the current move started at a stop (1) or from mid-stroke (0)
-N_STATE = MOVE_FROM_STOP + 1
+LAST_DIR = MOVE_FROM_STOP + 1  # the direction of the last move (+1, -1; 0 before the first)
+REVERSAL = LAST_DIR + 1  # 1 while the latest command reversed a move without a rest
+FILL = REVERSAL + 1  # m of stroke the move's flow still compresses into its chamber before the piston follows
+RUN_ON = FILL + 1  # m (signed) the chamber's expansion still carries the piston after the valve-off
+N_STATE = RUN_ON + 1
+RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
 S_SENS = KH + 1
@@ -249,7 +254,7 @@ def _make_run(observer):
             frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
             min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
             on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
-            on_rs0, on_es0 = pr[DELAY_ON_RS], pr[DELAY_ON_ES]
+            on_rs0, on_eu0 = pr[DELAY_ON_RS], pr[DELAY_ON_EU]
             s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
             p_ref = pr[DELAY_P_REF]
             g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
@@ -285,6 +290,7 @@ def _make_run(observer):
                 if raw != cmd_raw:
                     cmd_raw = raw
                     t_change = t
+                    st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
                 c_new = c
                 if raw != c:
                     # the delays drift with the supply pressure (the hold level before the move), the
@@ -295,7 +301,11 @@ def _make_run(observer):
                     # retraction -> extension at 5.5 and 31.5 MPa, 0 and 20 kN: within 2 ms)
                     dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
                     load_at_rest = load if raw == 0.0 else 0.0
-                    on_e = max((on_es0 if at_stop > 0.0 and x <= 0.0 else on_e0) + s_on_e * dp_ref, 0.0)
+                    # an extension after a retraction from mid-stroke starts later: the rod-less
+                    # chamber rests drained below 0 gauge, its air expanded (at the retracted stop
+                    # it is no longer than its dead volume; after an extension it is locked full)
+                    drained = st[LAST_DIR] < 0.0 and st[REVERSAL] == 0.0 and not (at_stop > 0.0 and x <= 0.0)
+                    on_e = max((on_e0 if drained else on_eu0) + s_on_e * dp_ref, 0.0)
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
                     # a move from a stop starts apart: reaching the extended stop filled the rod-less
                     # chamber to the supply pressure, and the check valve locked it there; at the
@@ -341,16 +351,24 @@ def _make_run(observer):
                         for e in (E_EXT - KM, E_RET - KM):
                             _carry(st, e, rho, rho * rho * st[KP + (N_KF + 1) * e] + (1.0 - rho * rho))
                         st[HOLD_AT_MOVE] = p_hold
-                    if modulus > 0.0:
+                    if modulus > 0.0 and st[REVERSAL] == 0.0:  # (a reversal: both chambers stay pressurised)
                         # the filling chamber's fluid is compressed from its rest pressure to the moving
                         # one before the piston follows; after the valve closes part of it expands
-                        # into the run-on (_compression)
+                        # into the run-on (_compression). The estimate follows both as the piston
+                        # does: the move's first flow fills the compression (FILL) before x moves,
+                        # and the expansion comes over RUN_ON_TAU after the valve-off, not at once
                         p_h = p_hold if have_hold > 0.0 else 0.0
                         if c != 0.0 and at_stop == 0.0:
-                            x += c * release * _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
+                            filled = _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e) - st[FILL]
+                            st[RUN_ON] = c * release * max(filled, 0.0)
                         if c_new != 0.0:
-                            x -= c_new * _compression(c_new, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
-                        x = min(max(x, 0.0), stroke)
+                            x = min(max(x + st[RUN_ON], 0.0), stroke)  # what is left of the last run-on, at once
+                            st[RUN_ON] = 0.0
+                            st[FILL] = _compression(c_new, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
+                    else:
+                        st[RUN_ON] = 0.0
+                    if c_new == 0.0 or st[REVERSAL] > 0.0 or modulus <= 0.0:
+                        st[FILL] = 0.0
                     c = c_new
                     t_move = 0.0
                     s_move = 0.0
@@ -363,10 +381,15 @@ def _make_run(observer):
                     t_below = 0.0
                     if c != 0.0:
                         st[MOVE_FROM_STOP] = at_stop
+                        st[LAST_DIR] = c
                         at_stop = 0.0
                         if have_hold > 0.0:
                             p_filt = p_hold
                 q = 0.0
+                if c == 0.0 and st[RUN_ON] != 0.0:
+                    step = st[RUN_ON] * min(dt / RUN_ON_TAU, 1.0)
+                    x = min(max(x + step, 0.0), stroke)
+                    st[RUN_ON] -= step
                 if c == 0.0:
                     # the supply pressure at rest, once the closing transient has passed: the
                     # reference of the stop detector and of the supply relation
@@ -480,6 +503,7 @@ def _make_run(observer):
                                 target = stroke if c > 0.0 else 0.0
                                 if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
                                     x = target
+                                    st[FILL] = 0.0
                                     sig = stop_sig
                                     at_stop = 1.0
                                     flag |= STOP_DETECTED
@@ -494,6 +518,10 @@ def _make_run(observer):
                         q = q_last  # hold the last good flow through a dropout
                     if q > 0.0:
                         dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
+                        if st[FILL] > 0.0:  # the flow still compresses the chamber's fluid
+                            taken = min(st[FILL], dx)
+                            st[FILL] -= taken
+                            dx -= taken
                         if observe and good:  # the move's sensitivity of x to the load, dx/dload
                             if c > 0.0:
                                 drive = ain_e * pi - aout_e * po - f_e - load

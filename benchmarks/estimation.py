@@ -182,7 +182,7 @@ def main(argv=None):
     def scale(key):  # s/Pa -> ms/MPa, s/N -> ms/kN, s -> ms
         return 1e9 if key.startswith("delay_slope") else 1e6 if key.startswith("delay_load") else 1e3
 
-    d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k != "delay_pressure"}
+    d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k.startswith("delay_") and k != "delay_pressure"}
     print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from three sensor logs (10 and 28 "
           f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
     speeds = speed(cal, circuit)

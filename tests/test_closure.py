@@ -90,10 +90,9 @@ def test_delays_of_a_sensor_cylinder_are_kept_and_only_k_and_f_refitted(dn20, lo
     """A face's workflow, where a few cylinders carry a displacement sensor: the valve delays
     identified on one of them (same valve and hoses, here two sensor logs at 10 and 28 MPa)
     are kept, and this cylinder's k and F come from its own closures. On the unseen run at 20
-    MPa the worst error measured 7.9 mm with the kept delays, 7.6 with the closures' own (12 /
-    27 MPa: 5.2 / 12.0 against 7.0 / 9.2; the closures do not pin delay_on down, 48 ms where
-    the sensor finds 78-98, and their k and F make up for it in open loop; in closed loop and
-    with the load observer the kept delays do better, README)."""
+    MPa the worst error measured 5.9 mm with the kept delays against 7.5 mm with the closures'
+    own (12 / 27 MPa: 4.4 / 8.6 against 6.3 / 9.5; the closures do not pin delay_on down: 53 ms
+    where the sensor finds 79-98)."""
     from hydrapos.calibration.delays import identify_delays
 
     logs, _ = logs_and_runs
@@ -104,6 +103,6 @@ def test_delays_of_a_sensor_cylinder_are_kept_and_only_k_and_f_refitted(dn20, lo
     assert kept.delays == delays and "delays kept" in kept.source
     assert kept.model("DN20", "extend").k != own.model("DN20", "extend").k  # refitted with the kept delays
     r = Plant(dn20, supply_pressure=20e6, seed=77).run(UNSEEN)[0]
-    o = StrokeEstimator.from_calibration(kept, dn20.cylinder.stroke, pipe="DN20").update(
-        r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
-    assert np.abs(o["x"] - r.true["x"]).max() < 9e-3
+    worst = [float(np.abs(StrokeEstimator.from_calibration(cal, dn20.cylinder.stroke, pipe="DN20").update(
+        r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])["x"] - r.true["x"]).max()) for cal in (own, kept)]
+    assert worst[1] < 9e-3 and worst[1] < worst[0]

@@ -349,6 +349,12 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
     click.echo(f"valve delays from {len(logs)} log(s){at}: extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
                f"retract on {d['delay_on_retract']:.0f} / off {d['delay_off_retract']:.0f} ms; "
                f"RMS stroke error over the moves {rms * 1e3:.2f} mm -> {output}")
+    starts = [f"{text} {d[k]:.0f} ms" for k, text in (
+        ("delay_on_undrained", "extending with the rod-less chamber not drained (from the retracted stop, "
+                               "after an extension; 'extend on' is after a retraction)"),
+        ("delay_on_retract_stop", "retracting from the extended stop")) if k in d]
+    if starts:
+        click.echo(f"  start delays of their own: {'; '.join(starts)}")
     if "delay_pressure" in cal.delays:
         slopes = ", ".join(f"{k[12:]} {v * 1e9:+.2f}" for k, v in cal.delays.items() if k.startswith("delay_slope_"))
         click.echo(f"  change with supply pressure (ms/MPa): {slopes}")

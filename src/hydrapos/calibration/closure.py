@@ -214,7 +214,20 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
             hold = _hold_level(log, int(np.searchsorted(log.time, m.start)))
             dp = hold - delays.get("delay_pressure", base.delay_pressure) if np.isfinite(hold) else 0.0
             shifts[m] = (delays.get(f"delay_slope_on{suffix}", 0.0) * dp, delays.get(f"delay_slope_off{suffix}", 0.0) * dp)
+        # a move's start delay by where it starts from, as the estimator's (kernel.run)
+        for c in closures:
+            last = 0
+            for k, m in enumerate(c.moves):
+                if m.direction > 0 and "delay_on_undrained" in delays and not (k > 0 and last < 0):
+                    shifts[m] = (shifts[m][0] + delays["delay_on_undrained"] - on0["extend"], shifts[m][1])
+                if m.direction < 0 and k == 0 and "delay_on_retract_stop" in delays:
+                    shifts[m] = (shifts[m][0] + delays["delay_on_retract_stop"] - on0["retract"], shifts[m][1])
+                last = m.direction
     theta0 = np.clip(theta0, lower, upper)
+    # the filling chamber's compression, as the estimator has it: a move from mid-stroke first fills
+    # it, one that ends short of a stop runs on by its release share (kernel._compression)
+    chamber = _chamber(delays)
+    holds = {m: _hold_level(logs[m.log], int(np.searchsorted(logs[m.log].time, m.start))) for c in closures for m in c.moves}
 
     def unpack(theta):
         got = {name: {d: float(theta[2 * i + j]) for j, d in enumerate(DIRECTIONS)} for i, name in enumerate(names)}
@@ -234,13 +247,19 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         r = []
         for c in closures:
             travel = 0.0
+            x0 = 0.0 if c.moves[0].direction > 0 else stroke  # a closure starts at a stop
             for m in c.moves:
                 d = _direction(m)
                 t, cum = logs[m.log].time, cums[m.log][d]
                 a = m.start + p["on"][d] + shifts[m][0]
                 b = m.end - (m.lag if np.isfinite(m.lag) else lag) if m.final else m.end + p["off"][d] + shifts[m][1]
-                if b > a:
-                    travel += m.direction * p["k"][d] * (np.interp(b, t, cum) - np.interp(a, t, cum)) / models[d].area_in
+                step = p["k"][d] * (np.interp(b, t, cum) - np.interp(a, t, cum)) / models[d].area_in if b > a else 0.0
+                if chamber is not None:
+                    step = max(step - _fill(chamber, m.direction, x0 + travel, stroke, holds[m]), 0.0)
+                    if not m.final:
+                        step += chamber[-1] * _fill(chamber, m.direction, x0 + travel + m.direction * step, stroke,
+                                                    holds[m])
+                travel += m.direction * step
             r.append(travel - c.travel)
         return np.array(r)
 
@@ -335,6 +354,27 @@ def describe_closures(fit: ClosureFit, pipe: str) -> str:
                      f"F = {m.force / 1e3:.2f} +/- {m.force_sigma / 1e3:.2f} kN, delay on {fit.delay_on[d] * 1e3:.0f} "
                      f"ms, off {fit.delay_off[d] * 1e3:.0f} ms; stops detected {lag * 1e3:.0f} ms after the arrival")
     return "\n".join(lines)
+
+
+def _chamber(delays: dict[str, float]) -> tuple[float, ...] | None:
+    """The compression settings of a calibration's delays (air, modulus, shares, release), or
+    None where it has none."""
+    if delays.get("compression_modulus", 0.0) <= 0.0:
+        return None
+    base = EstimatorSettings()
+    return tuple(float(delays.get(f"compression_{k}", getattr(base, f"compression_{k}")))
+                 for k in ("air", "modulus", "share_extend", "share_retract", "release"))
+
+
+def _fill(chamber: tuple[float, ...], direction: int, x: float, stroke: float, p_hold: float) -> float:
+    """How far [m] a move in ``direction`` from ``x`` starts short for its chamber's compression
+    (no load; ``kernel._compression``)."""
+    from hydrapos.estimation.kernel import _compression
+
+    air, modulus, share_e, share_r, _ = chamber
+    x = min(max(x, 0.0), stroke)
+    return float(_compression(float(direction), x, stroke, p_hold if np.isfinite(p_hold) else 0.0, 0.0, air, modulus,
+                              share_e, share_r, 1.0))
 
 
 def _direction(m: Move) -> str:

@@ -208,10 +208,10 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     free = np.array([True] * 4 + [not unmeasured and not keep_delays] * 2
                     + [f and not keep_delays for f in partial] + [unmeasured])
     shifts = {m: (0.0, 0.0) for c in closures for m in c.moves}
+    holds = {m: _hold_level(logs[m.log], int(np.searchsorted(logs[m.log].time, m.start))) for m in shifts}
     if keep_delays:  # they drift with the hold pressure before each move, as the estimator's do
         for m in shifts:
-            log, suffix = logs[m.log], "" if m.direction > 0 else "_retract"
-            hold = _hold_level(log, int(np.searchsorted(log.time, m.start)))
+            suffix, hold = "" if m.direction > 0 else "_retract", holds[m]
             dp = hold - delays.get("delay_pressure", base.delay_pressure) if np.isfinite(hold) else 0.0
             shifts[m] = (delays.get(f"delay_slope_on{suffix}", 0.0) * dp, delays.get(f"delay_slope_off{suffix}", 0.0) * dp)
         # a move's start delay by where it starts from, as the estimator's (kernel.run)
@@ -227,7 +227,6 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     # the filling chamber's compression, as the estimator has it: a move from mid-stroke first fills
     # it, one that ends short of a stop runs on by its release share (kernel._compression)
     chamber = _chamber(delays)
-    holds = {m: _hold_level(logs[m.log], int(np.searchsorted(logs[m.log].time, m.start))) for c in closures for m in c.moves}
 
     def unpack(theta):
         got = {name: {d: float(theta[2 * i + j]) for j, d in enumerate(DIRECTIONS)} for i, name in enumerate(names)}

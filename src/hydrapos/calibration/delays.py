@@ -27,11 +27,11 @@ AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts
 # the keys of the moves with a start delay of their own, by direction: a retraction from the
 # extended stop, an extension whose rod-less chamber is not drained (all but those after a
 # retraction from mid-stroke)
-FROM_STOP = {1: 2, -1: -2}
+OWN_START = {1: 2, -1: -2}
 
 
 def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
-    """Per direction (+1, −1; ``FROM_STOP`` for the moves with a start of their own): the stroke
+    """Per direction (+1, −1; ``OWN_START`` for the moves with a start of their own): the stroke
     error [m] at every sample of its moves, from each move's command to the next move, relative
     to the error the move started with."""
     out: dict[int, list[float]] = {1: [], -1: [], 2: [], -2: []}
@@ -55,12 +55,12 @@ def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None
             window = err[a:stop + 1] - err[a - 1]
             d = int(cmd[a])
             at_end = o["x"][a - 1] >= stroke if d < 0 else o["x"][a - 1] <= 0.0
-            from_stop = a > 0 and at_end and _ended_at_stop(cmd, o["flags"], a, x0, stroke)
+            own_start = a > 0 and at_end and _ended_at_stop(cmd, o["flags"], a, x0, stroke)
             if d > 0:  # an extension starts apart unless it follows a retraction from mid-stroke (its
                 # rod-less chamber drained) after a rest
                 last = cmd[:a][cmd[:a] != 0]
-                from_stop = from_stop or not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
-            out[FROM_STOP[d] if from_stop else d].extend(window[np.isfinite(window)].tolist())
+                own_start = own_start or not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
+            out[OWN_START[d] if own_start else d].extend(window[np.isfinite(window)].tolist())
     return out
 
 
@@ -141,7 +141,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
     base = EstimatorSettings(**_compression(calibration))
 
-    # the moves of FROM_STOP have their own start delay; their stop delay is their direction's
+    # the moves of OWN_START have their own start delay; their stop delay is their direction's
     # (all end at a rest short of a stop). Where a direction has no other moves, one for all
     merge: list[int] = []
 
@@ -151,7 +151,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
             for off in grid_off:
                 errs = _move_errors(logs, ext, ret, stroke, on, off, load, base)
                 for d in merge:
-                    errs[d], errs[FROM_STOP[d]] = errs[FROM_STOP[d]], []
+                    errs[d], errs[OWN_START[d]] = errs[OWN_START[d]], []
                 table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
         return table
 
@@ -161,7 +161,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
         if not any(np.isfinite(v[d]) for v in table.values()):
             merge.append(d)
             for v in table.values():
-                v[d], v[FROM_STOP[d]] = v[FROM_STOP[d]], np.nan
+                v[d], v[OWN_START[d]] = v[OWN_START[d]], np.nan
     best = {}
     for d in (1, -1, 2, -2):
         scored = {k: v[d] for k, v in table.items() if np.isfinite(v[d])}

@@ -84,9 +84,9 @@ class EstimatorSettings:
       s at 25 MPa), retracting by up to 2.6 times until 0.5 s, as the check valve's pilot
       lifts; the times were chosen by the stroke error of held-out runs in open and closed
       loop, docs/estimation.md. No command pending; the filtered supply drop above
-      ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the peak of the drop filtered over 0.2 s, from
-      0.5 s into the move) each sample gives the load at which the cylinder
-      model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
+      ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the peak
+      of the drop filtered over 0.2 s, from 0.5 s into the move) each sample gives the load at
+      which the cylinder model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's
       samples (once there are 0.2 s of them) update a Kalman filter of the load, of the error
@@ -179,13 +179,15 @@ SETTING_COLUMNS = {
     EK.STOP_SIGMA: "stop_sigma", EK.STOP_HOLD: "stop_hold", EK.DELAY_ON_E: "delay_on", EK.DELAY_OFF_E: "delay_off",
     EK.SLOPE_ON_E: "delay_slope_on", EK.SLOPE_OFF_E: "delay_slope_off", EK.SLOPE_ON_R: "delay_slope_on_retract",
     EK.SLOPE_OFF_R: "delay_slope_off_retract", EK.DELAY_P_REF: "delay_pressure", EK.SUP_A: "supply_a",
-    EK.SUP_B: "supply_b", EK.SUP_G_E: "supply_g_extend", EK.SUP_G_R: "supply_g_retract", EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
+    EK.SUP_B: "supply_b", EK.SUP_G_E: "supply_g_extend", EK.SUP_G_R: "supply_g_retract",
+    EK.OBSERVE: "observe_load", EK.LOAD_STEP: "load_step", EK.LOAD_MAX: "load_max",
     EK.LOAD_FRAC: "load_fraction", EK.LOAD_MIN_TIME: "load_min_time", EK.LOAD_SIGMA: "load_sigma",
     EK.SUP_ERR: "supply_error", EK.SUP_DROP_ERR: "supply_drop_error", EK.TAU_HOLD: "tau_hold",
     EK.HOLD_SETTLE: "hold_settle", EK.LOAD_OFF_E: "delay_load_off",
     EK.LOAD_OFF_R: "delay_load_off_retract", EK.HOLD_MEMORY: "hold_memory", EK.HOLD_DRIFT: "hold_drift",
     EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
-    EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release", EK.LOAD_MIN_TIME_MID: "load_min_time_mid",
+    EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
+    EK.LOAD_MIN_TIME_MID: "load_min_time_mid",
 }
 
 

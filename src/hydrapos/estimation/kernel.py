@@ -307,9 +307,8 @@ def _make_run(observer):
                     drained = st[LAST_DIR] < 0.0 and st[REVERSAL] == 0.0 and not (at_stop > 0.0 and x <= 0.0)
                     on_e = max((on_e0 if drained else on_eu0) + s_on_e * dp_ref, 0.0)
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
-                    # a move from a stop starts apart: reaching the extended stop filled the rod-less
-                    # chamber to the supply pressure, and the check valve locked it there; at the
-                    # retracted stop the rod-less chamber is no longer than its dead volume
+                    # a retraction from the extended stop starts apart: reaching the stop filled the
+                    # rod-less chamber to the supply pressure, and the check valve locked it there
                     on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if c == 0.0:

@@ -195,6 +195,16 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         dt = np.diff(log.time, prepend=log.time[0])  # the estimator's rectangle rule: q_i * (t_i - t_(i-1))
         drives.append({d: (models[d].area_in * p_in - models[d].area_out * p_out, dt) for d in DIRECTIONS})
 
+    # a move's start delay by where it starts from, as the estimator's (kernel.run): an extension's
+    # own delay_on_undrained and a retraction's from the extended stop, as leads over delay_on
+    # (the leads stay as given: the closures cannot tell them apart from the level. A retraction's
+    # from the stop fitted on its own came out 62 ms ahead on the demo's field logs and 109 ms on
+    # test_closure's, where a sensor finds 48: the closures fix it, delay_off_retract - delay_on_retract
+    # and the one of both from the stop, and the full strokes fix the sum of the two former)
+    groups = _start_groups(closures)
+    leads = {"undrained": delays.get("delay_on_undrained", on0["extend"]) - on0["extend"],
+             "stop": delays.get("delay_on_retract_stop", on0["retract"]) - on0["retract"]}
+
     # theta: log k-ratio, F [kN], delay_on, delay_off (per direction), one lag
     names = ["k", "F", "on", "off"]
     theta0 = np.array([0.0, 0.0, models["extend"].force / 1e3, models["retract"].force / 1e3,
@@ -214,15 +224,8 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
             suffix, hold = "" if m.direction > 0 else "_retract", holds[m]
             dp = hold - delays.get("delay_pressure", base.delay_pressure) if np.isfinite(hold) else 0.0
             shifts[m] = (delays.get(f"delay_slope_on{suffix}", 0.0) * dp, delays.get(f"delay_slope_off{suffix}", 0.0) * dp)
-        # a move's start delay by where it starts from, as the estimator's (kernel.run)
-        for c in closures:
-            last = 0
-            for k, m in enumerate(c.moves):
-                if m.direction > 0 and "delay_on_undrained" in delays and not (k > 0 and last < 0):
-                    shifts[m] = (shifts[m][0] + delays["delay_on_undrained"] - on0["extend"], shifts[m][1])
-                if m.direction < 0 and k == 0 and "delay_on_retract_stop" in delays:
-                    shifts[m] = (shifts[m][0] + delays["delay_on_retract_stop"] - on0["retract"], shifts[m][1])
-                last = m.direction
+    for m, g in groups.items():
+        shifts[m] = (shifts[m][0] + leads.get(g, 0.0), shifts[m][1])
     theta0 = np.clip(theta0, lower, upper)
     # the filling chamber's compression, as the estimator has it: a move from mid-stroke first fills
     # it, one that ends short of a stop runs on by its release share (kernel._compression)
@@ -279,6 +282,10 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         **{k: v for k, v in delays.items() if k.startswith("compression_")},
         "delay_on": p["on"]["extend"], "delay_off": p["off"]["extend"],
         "delay_on_retract": p["on"]["retract"], "delay_off_retract": p["off"]["retract"]}
+    if not keep_delays:  # the start delays of their own keep their leads
+        new_delays.update({f"delay_on{s}": p["on"][d] + leads[g] for s, d, g in
+                           (("_undrained", "extend", "undrained"), ("_retract_stop", "retract", "stop"))
+                           if f"delay_on{s}" in delays})
     source = ((calibration.source + "; " if calibration.source else "") + f"closures between stops ({len(closures)})"
               + (", delays kept" if keep_delays else ""))
     cal = replace(calibration, models=new_models, delays=new_delays, source=source)
@@ -289,6 +296,24 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     fitted = {d: new_models[(m.pipe, d)] for d, m in models.items()}
     return cal, ClosureFit(closures, fitted, p["on"], p["off"], measured, lag if unmeasured else np.nan,
                            _rms(before), _rms(fit.fun), float(np.max(np.abs(fit.fun))))
+
+
+def _start_groups(closures: list[Closure]) -> dict[Move, str]:
+    """Each move's start as the estimator's delays tell them apart (``kernel.run``): an extension
+    "drained" after a retraction from mid-stroke (not at a reversal, which keeps both chambers
+    pressurised), else "undrained"; a retraction from the extended stop (a closure's first
+    move) "stop", else "mid"."""
+    out = {}
+    for c in closures:
+        prev = None
+        for m in c.moves:
+            if m.direction > 0:
+                out[m] = ("drained" if prev is not None and prev.direction < 0 and prev.end < m.start
+                          else "undrained")
+            else:
+                out[m] = "stop" if prev is None else "mid"
+            prev = m
+    return out
 
 
 def _standard_errors(fit, free) -> np.ndarray:

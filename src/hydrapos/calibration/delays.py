@@ -21,6 +21,8 @@ import numpy as np
 from hydrapos.calibration.model import Calibration, CalibrationError
 from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
+from hydrapos.params import Circuit
+from hydrapos.sim.plant import Plant, Step
 
 
 AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts at it
@@ -28,6 +30,12 @@ AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts
 # extended stop, an extension whose rod-less chamber is not drained (all but those after a
 # retraction from mid-stroke)
 OWN_START = {1: 2, -1: -2}
+# a working cycle with every kind of start: partial moves that alternate in direction from
+# mid-stroke rests (as a face's cylinders move), a retraction from the extended stop, full strokes
+WORKING_CYCLE = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(-1, 0.8), Step(0, 1.0), Step(1, 1.5), Step(0, 1.0),
+                 Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0), Step(-1, 1.0), Step(0, 1.0), Step(1, 0.6),
+                 Step(0, 1.0), Step(-1, 1.5), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
+START_KEYS = ("delay_on", "delay_on_undrained", "delay_on_retract", "delay_on_retract_stop")
 
 
 def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
@@ -124,6 +132,20 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     if by_pressure:
         delays["delay_pressure"] = p_ref
     return replace(calibration, delays={**_compression(calibration), **delays}), float(max(f[1] for f in fits))
+
+
+def circuit_starts(circuit: Circuit, calibration: Calibration, pipe: str | None = None,
+                   supply_pressure: float = 18e6, seed: int = 1) -> dict[str, float]:
+    """The start delays (:data:`START_KEYS`) of ``calibration``'s flow models on the circuit's own
+    working cycle, simulated with a displacement sensor at ``supply_pressure`` [Pa]: what the
+    circuit's structure says about the starts of each kind, where no cylinder has a sensor.
+    Self-calibration keeps their leads over ``delay_on`` and ``delay_on_retract`` (the rod-less
+    chamber's state, the retraction from the stop; the closures cannot tell a lead from its
+    level) and fits the levels. Assumed: the circuit's chambers, hoses and check valve as given
+    (the valve's timing may differ: it shifts the levels, which the closures fit)."""
+    log = Plant(circuit, supply_pressure=supply_pressure, seed=seed).run(WORKING_CYCLE)[0].as_log("circuit")
+    found = identify_delays([log], calibration, circuit.cylinder.stroke, pipe)[0].delays
+    return {k: found[k] for k in START_KEYS if k in found}
 
 
 def _compression(calibration: Calibration) -> dict[str, float]:

@@ -22,7 +22,7 @@ half its level during the move and ends where it falls through it and stays belo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -254,7 +254,10 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
                       delays={**compression_settings(circuit), **(delays or {})}, supply=supply)
     if closures:
         from hydrapos.calibration.closure import fit_closures
+        from hydrapos.calibration.delays import circuit_starts
 
+        if delays is None:  # the starts' leads from the circuit; the closures fit the levels
+            cal = replace(cal, delays={**cal.delays, **circuit_starts(circuit, cal, pipe)})
         try:
             cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=delays is not None)[0]
         except CalibrationError:

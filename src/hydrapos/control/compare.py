@@ -37,6 +37,7 @@ from hydrapos.calibration.delays import identify_delays, identify_run_on
 from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
+from hydrapos.calibration.delays import WORKING_CYCLE
 from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
@@ -47,11 +48,7 @@ from hydrapos.sim.plant import Plant, Step
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
 STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer",
               "self-calibrated, sensor delays + observer", "sensor-feedback")
-# the working cycle of the identification logs: partial moves that alternate in direction from
-# mid-stroke rests (as a face's cylinders move), a retraction from the extended stop, and full strokes
-TRAINING = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(-1, 0.8), Step(0, 1.0), Step(1, 1.5), Step(0, 1.0),
-            Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0), Step(-1, 1.0), Step(0, 1.0), Step(1, 0.6), Step(0, 1.0),
-            Step(-1, 1.5), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
+TRAINING = WORKING_CYCLE  # the identification logs' cycle
 TRAINING_LOAD = 15e3  # N: the loaded identification log's load (none of the grid's loads)
 PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)  # the grid's supply pressures
 # the targets' bands: 95th-percentile final error within 18 mm at 5-10 MPa and 9 mm (1 % of the

@@ -37,12 +37,15 @@ def test_full_strokes_are_found_from_pressure_alone(runs):
         assert abs(x[s.start] - (0.9 if s.direction == "retract" else 0.0)) < 3e-3
 
 
-@pytest.mark.parametrize("closures, tol", [(False, 0.03), (True, 0.01)])
+@pytest.mark.parametrize("closures, tol", [(False, 0.03), (True, 0.015)])
 def test_self_calibration_recovers_the_flow(dn20, runs, closures, tol):
     """Three logs without a displacement sensor, 8-28 MPa: the self-calibrated model's flow
     against the steady model of the same circuit. Measured: from the full strokes' own flow
     window 1.2-2.7 % low (it runs 40-80 ms longer than the motion, while the hoses fill and
-    after the stop); refitted on the closures between stops 0.1-0.5 % low."""
+    after the stop); refitted on the closures between stops with the circuit's valve delays
+    kept, extending 0.3-0.4 % low and retracting 0.4-1.1 % (the closures' own delays, the code
+    before: 0.1-0.7 %, but 30-90 ms off the true delays, which cost partial moves their stroke:
+    test_closure). The issue's target for the steady flow: 3 %."""
     cal, strokes = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=closures)
     assert len(strokes) == 6
     for direction in ("extend", "retract"):

@@ -262,7 +262,9 @@ def calibrate_drops(file, as_json):
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")
 @click.option("--pipe", required=True, help="The pipe layout the logs were taken on (e.g. DN20).")
 @click.option("--self", "self_cal", is_flag=True,
-              help="Self-calibrate from full strokes (stop to stop), without a displacement sensor.")
+              help="Self-calibrate from full strokes (stop to stop) and the closures between stops, without a "
+                   "displacement sensor; the valve's delays from the circuit, its valve matched to the logs' "
+                   "opening dips (unless --delays-from).")
 @click.option("--delays-from", "delays_from", type=click.Path(dir_okay=False, path_type=Path),
               help="With --self: keep the valve delays of this calibration (TOML; identified on a cylinder with "
                    "a displacement sensor and the same valve and hoses) and refit only k and F.")
@@ -296,8 +298,13 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_fil
             click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
                        f"F = {m.force / 1e3:.2f}{sig} kN")
         source = " full strokes:"  # what the supply relation was fitted on
+        if delays is None:  # the circuit's, its valve matched to the logs (the closures cannot pin them)
+            from hydrapos.calibration.valve import with_circuit_delays
+
+            cal, said = with_circuit_delays(cal, data, circuit, pipe)
+            click.echo(said)
         try:
-            cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe, keep_delays=delays is not None)
+            cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe, keep_delays=True)
             click.echo(describe_closures(closure_fit, pipe))
             source = " moves (their steady parts):"
         except CalibrationError as e:

@@ -21,8 +21,7 @@ import numpy as np
 from hydrapos.calibration.model import Calibration, CalibrationError
 from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
-from hydrapos.params import Circuit
-from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.plant import Step
 
 
 AT_STOP = 5e-3  # m: a log whose displacement starts this close to a stop starts at it
@@ -35,52 +34,70 @@ OWN_START = {1: 2, -1: -2}
 WORKING_CYCLE = [Step(0, 1.0), Step(1, 1.5), Step(0, 1.0), Step(-1, 0.8), Step(0, 1.0), Step(1, 1.5), Step(0, 1.0),
                  Step(1, 12.0, True), Step(1, 0.5), Step(0, 1.0), Step(-1, 1.0), Step(0, 1.0), Step(1, 0.6),
                  Step(0, 1.0), Step(-1, 1.5), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.5), Step(0, 0.5)]
-START_KEYS = ("delay_on", "delay_on_undrained", "delay_on_retract", "delay_on_retract_stop")
 
 
-def _move_errors(logs: list[Log], ext, ret, stroke, on, off, load=0.0, base=None) -> dict[int, list[float]]:
-    """Per direction (+1, −1; ``OWN_START`` for the moves with a start of their own): the stroke
-    error [m] at every sample of its moves, from each move's command to the next move, relative
-    to the error the move started with."""
-    out: dict[int, list[float]] = {1: [], -1: [], 2: [], -2: []}
-    settings = replace(base or EstimatorSettings(), delay_on=on, delay_off=off)
+BLOCK = 32  # candidate delays run side by side as the columns of one estimator
+
+
+def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) -> dict[int, tuple]:
+    """For each candidate (delay_on, delay_off) of ``pairs`` (one for both directions), per
+    direction (+1, −1; ``OWN_START`` for the moves with a start of their own): the sum of the
+    squared stroke errors [m²] and their number over every sample of its moves, from each move's
+    command to the next move, relative to the error the move started with. The candidates run as
+    the columns of one estimator (``BLOCK`` at a time)."""
+    n = len(pairs)
+    out = {d: (np.zeros(n), np.zeros(n)) for d in (1, -1, 2, -2)}
+    settings = base or EstimatorSettings()
     for log in logs:
         x = log.channels["x"]
         x0 = float(np.nan_to_num(x[0]))
         if min(x0, stroke - x0) < AT_STOP:  # the log starts at a stop (the sensor's reading is noisy)
             x0 = 0.0 if x0 < stroke / 2 else stroke
-        est = StrokeEstimator(ext, ret, stroke, x0=x0, load0=load, settings=settings)
-        o = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])
-        err = o["x"] - x
         cmd = log.valve_cmd
         changes = np.flatnonzero(np.diff(cmd)) + 1
         bounds = np.r_[changes, len(cmd)]
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            if cmd[a] == 0 or (o["flags"][a:b] & 2).any():
-                continue  # holds, and moves that end on a stop (the stop re-zeros them)
-            end = np.flatnonzero(cmd[b:] != 0)
-            stop = b + (end[0] if end.size else len(cmd) - b) - 1  # the run-on lasts until the next move
-            window = err[a:stop + 1] - err[a - 1]
-            d = int(cmd[a])
-            at_end = o["x"][a - 1] >= stroke if d < 0 else o["x"][a - 1] <= 0.0
-            own_start = a > 0 and at_end and _ended_at_stop(cmd, o["flags"], a, x0, stroke)
-            if d > 0:  # an extension starts apart unless it follows a retraction from mid-stroke (its
-                # rod-less chamber drained) after a rest
-                last = cmd[:a][cmd[:a] != 0]
-                own_start = own_start or not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
-            out[OWN_START[d] if own_start else d].extend(window[np.isfinite(window)].tolist())
+        for k in range(0, n, BLOCK):
+            cols = pairs[k:k + BLOCK]
+            est = StrokeEstimator(ext, ret, stroke, x0=x0, load0=load, settings=settings, n=len(cols))
+            for j, (on, off) in enumerate(cols):
+                est.prm[j] = StrokeEstimator(ext, ret, stroke, settings=replace(settings, delay_on=on,
+                                                                                 delay_off=off)).prm[0]
+            o = est.update_by_cylinder(log.time, *(np.broadcast_to(a, (len(cols), len(a))) for a in
+                                                   (cmd, log.channels["p_in"], log.channels["p_out"])))
+            err = o["x"] - x
+            stopped = (o["flags"] & 2) != 0
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                if cmd[a] == 0:
+                    continue  # holds
+                end = np.flatnonzero(cmd[b:] != 0)
+                stop = b + (end[0] if end.size else len(cmd) - b) - 1  # the run-on lasts until the next move
+                window = err[:, a:stop + 1] - err[:, a - 1:a]
+                d = int(cmd[a])
+                at_end = o["x"][:, a - 1] >= stroke if d < 0 else o["x"][:, a - 1] <= 0.0
+                own_start = (a > 0) & at_end & _ended_at_stop(cmd, stopped, a, x0, stroke)
+                if d > 0:  # an extension starts apart unless it follows a retraction from mid-stroke (its
+                    # rod-less chamber drained) after a rest
+                    last = cmd[:a][cmd[:a] != 0]
+                    own_start |= not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
+                good = np.isfinite(window)
+                sq, count = np.where(good, window, 0.0) ** 2 @ np.ones(window.shape[1]), good.sum(axis=1)
+                keep = ~stopped[:, a:b].any(axis=1)  # moves that end on a stop are left out (the stop re-zeros them)
+                for group, mask in ((OWN_START[d], keep & own_start), (d, keep & ~own_start)):
+                    out[group][0][k:k + len(cols)] += np.where(mask, sq, 0.0)
+                    out[group][1][k:k + len(cols)] += np.where(mask, count, 0)
     return out
 
 
-def _ended_at_stop(cmd: np.ndarray, flags: np.ndarray, a: int, x0: float, stroke: float) -> bool:
-    """Whether the piston rests at a stop at sample ``a`` as the estimator sees it: the last move
-    before it ended with a detected stop, or there was none and the log starts at a stop."""
+def _ended_at_stop(cmd: np.ndarray, stopped: np.ndarray, a: int, x0: float, stroke: float) -> np.ndarray:
+    """Per column of ``stopped`` (the estimator's stop flags, (N, M)): whether the piston rests at a
+    stop at sample ``a`` as the estimator sees it: the last move before it ended with a detected
+    stop, or there was none and the log starts at a stop."""
     moving = np.flatnonzero(cmd[:a] != 0)
     if not moving.size:
-        return bool(np.nan_to_num(x0) <= 0.0 or x0 >= stroke)
+        return np.full(len(stopped), bool(np.nan_to_num(x0) <= 0.0 or x0 >= stroke))
     last = moving[-1]
     begin = np.flatnonzero(cmd[:last] != cmd[last])
-    return bool((flags[(begin[-1] + 1 if begin.size else 0):a] & 2).any())
+    return stopped[:, (begin[-1] + 1 if begin.size else 0):a].any(axis=1)
 
 
 def _hold_pressure(log: Log) -> float:
@@ -134,20 +151,6 @@ def identify_delays(logs: list[Log], calibration: Calibration, stroke: float, pi
     return replace(calibration, delays={**_compression(calibration), **delays}), float(max(f[1] for f in fits))
 
 
-def circuit_starts(circuit: Circuit, calibration: Calibration, pipe: str | None = None,
-                   supply_pressure: float = 18e6, seed: int = 1) -> dict[str, float]:
-    """The start delays (:data:`START_KEYS`) of ``calibration``'s flow models on the circuit's own
-    working cycle, simulated with a displacement sensor at ``supply_pressure`` [Pa]: what the
-    circuit's structure says about the starts of each kind, where no cylinder has a sensor.
-    Self-calibration keeps their leads over ``delay_on`` and ``delay_on_retract`` (the rod-less
-    chamber's state, the retraction from the stop; the closures cannot tell a lead from its
-    level) and fits the levels. Assumed: the circuit's chambers, hoses and check valve as given
-    (the valve's timing may differ: it shifts the levels, which the closures fit)."""
-    log = Plant(circuit, supply_pressure=supply_pressure, seed=seed).run(WORKING_CYCLE)[0].as_log("circuit")
-    found = identify_delays([log], calibration, circuit.cylinder.stroke, pipe)[0].delays
-    return {k: found[k] for k in START_KEYS if k in found}
-
-
 def _compression(calibration: Calibration) -> dict[str, float]:
     """The calibration's chamber compression settings (``calibration.chamber``): kept, and the
     delays are fitted with them."""
@@ -168,14 +171,12 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     merge: list[int] = []
 
     def score(grid_on, grid_off):
-        table = {}
-        for on in grid_on:
-            for off in grid_off:
-                errs = _move_errors(logs, ext, ret, stroke, on, off, load, base)
-                for d in merge:
-                    errs[d], errs[OWN_START[d]] = errs[OWN_START[d]], []
-                table[(on, off)] = {d: float(np.sqrt(np.mean(np.square(e)))) if e else np.nan for d, e in errs.items()}
-        return table
+        pairs = [(float(on), float(off)) for on in grid_on for off in grid_off]
+        sums = _move_errors(logs, ext, ret, stroke, pairs, load, base)
+        for d in merge:
+            sums[d], sums[OWN_START[d]] = sums[OWN_START[d]], (np.zeros(len(pairs)), np.zeros(len(pairs)))
+        rms = {d: np.where(c > 0, np.sqrt(sq / np.maximum(c, 1)), np.nan) for d, (sq, c) in sums.items()}
+        return {pair: {d: float(r[i]) for d, r in rms.items()} for i, pair in enumerate(pairs)}
 
     coarse = np.arange(0.0, max_delay + 1e-9, 0.01)
     table = score(coarse, coarse)

@@ -22,7 +22,7 @@ half its level during the move and ends where it falls through it and stays belo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -228,11 +228,12 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
 
     With one stroke in a direction F is taken from ``prior`` (or the circuit's Coulomb
     friction); with several, F is fitted too. Then, with ``closures`` (where the logs have
-    them), k, F and the valve's delays are refitted on every stretch from one detected stop
-    to the next (:mod:`calibration.closure`): the full strokes' own flow window runs long,
-    the closures' is the estimator's. ``delays`` (a :attr:`Calibration.delays`, from a
-    cylinder with a displacement sensor and the same valve and hoses): kept, and only k and
-    F refitted on the closures.
+    them), k and F are refitted on every stretch from one detected stop to the next
+    (:mod:`calibration.closure`; the full strokes' own flow window runs long, the closures' is
+    the estimator's) with the valve's delays kept: ``delays`` (a :attr:`Calibration.delays`,
+    from a cylinder with a displacement sensor and the same valve and hoses) or, without them,
+    the circuit's own with its valve matched to the logs' opening dips
+    (:func:`valve.circuit_delays`: the closures cannot pin the delays themselves).
     """
     strokes = [s for log in logs for s in full_strokes(log)]
     cyl = circuit.cylinder
@@ -254,12 +255,12 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
                       delays={**compression_settings(circuit), **(delays or {})}, supply=supply)
     if closures:
         from hydrapos.calibration.closure import fit_closures
-        from hydrapos.calibration.delays import circuit_starts
+        from hydrapos.calibration.valve import with_circuit_delays
 
-        if delays is None:  # the starts' leads from the circuit; the closures fit the levels
-            cal = replace(cal, delays={**cal.delays, **circuit_starts(circuit, cal, pipe)})
+        if delays is None:
+            cal = with_circuit_delays(cal, logs, circuit, pipe)[0]
         try:
-            cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=delays is not None)[0]
+            cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=True)[0]
         except CalibrationError:
             pass  # no closure with both directions: the full strokes' fit stands
     return cal, strokes

@@ -38,6 +38,7 @@ from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.delays import WORKING_CYCLE
+from hydrapos.calibration.valve import with_valve_response
 from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
@@ -86,16 +87,6 @@ class Condition:
     seed: int
     circuit: str = "paper-dn20"  # a name of the circuits compared
     valve_ms: float = 0.0  # the valve's response (dead time + opening travel); 0: the circuit's own
-
-
-def with_valve_response(circuit: Circuit, response: float) -> Circuit:
-    """The circuit with its directional valve's dead time and travel times scaled so that
-    dead time + opening time = ``response`` [s] (their ratios kept)."""
-    v = circuit.valve
-    f = response / (v.dead_time + v.opening_time)
-    valve = dataclasses.replace(v, dead_time=v.dead_time * f, opening_time=v.opening_time * f,
-                                closing_time=v.closing_time * f)
-    return dataclasses.replace(circuit, name=f"{circuit.name}-valve{response * 1e3:g}ms", valve=valve)
 
 
 def grid(quick: bool, circuits: list[str] = ("paper-dn20",)) -> list[Condition]:

@@ -1,0 +1,125 @@
+"""The directional valve's response from the inlet pressure alone, and the circuit's valve
+delays with that valve: the delays of self-calibration, where no cylinder has a sensor.
+
+When the valve opens, the inlet pressure at the valve dips as the supply's fluid starts into
+the hose, a fixed time after the command: the valve's dead time and most of its opening travel
+(the DN20 preset, its 20 ms + 30 ms valve: 36.5-39.5 ms at 10 and 28 MPa; the same valve at
+twice its times: 59-60.5 ms). The dip is sharp (within 1.5 ms from move to move), so a log without
+a displacement sensor tells the valve's response. The circuit's valve is scaled (dead time,
+opening and closing time by one factor) until its simulated dip matches the logs', and the
+circuit with that valve runs the working cycle on the simulator with a displacement sensor: the
+estimator's delays are identified on it (:func:`delays.identify_delays`), with the flow models
+of the calibration at hand.
+
+The closures between stops cannot pin the delays themselves: a full stroke fixes its start
+delay only together with k and F (a valley: on the demo's field logs they came out 30-40 ms
+early with k 0.5 % low), and the leads of the starts of their own (the rod-less chamber's state,
+the retraction from the extended stop) not at all.
+
+Assumed: the circuit's hoses, chambers and check valve as given; the valve's dead time, opening
+and closing times scale together (one factor, from the opening's dip).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.optimize import brentq
+
+from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
+from hydrapos.calibration.model import Calibration
+from hydrapos.calibration.strokes import _hold_level, _moves
+from hydrapos.io.tables import Log
+from hydrapos.params import Circuit
+from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.sensors import moving_average
+
+FAST = 0.005  # s: running mean of p_in the dip is read from
+WINDOW = 0.1  # s after the command within which the dip is looked for
+REST = 0.5  # s at rest before a move whose opening counts (the supply and hose settled)
+FACTORS = (0.25, 4.0)  # the valve's times relative to the circuit's, searched within
+STROKES = [Step(0, 1.0), Step(1, 12.0, True), Step(0, 1.0), Step(-1, 30.0, True), Step(0, 1.0)]  # a bench's
+BENCH_MPA = (5.0, 12.0, 20.0, 31.0)  # supply pressures [MPa] of the simulated bench's full strokes
+PROBE = [Step(0, 0.6), Step(1, 0.2), Step(0, 0.6), Step(-1, 0.2), Step(0, 0.2)]  # two openings from rest
+
+
+def with_valve_response(circuit: Circuit, response: float) -> Circuit:
+    """The circuit with its directional valve's dead time and travel times scaled so that
+    dead time + opening time = ``response`` [s] (their ratios kept)."""
+    v = circuit.valve
+    f = response / (v.dead_time + v.opening_time)
+    valve = dataclasses.replace(v, dead_time=v.dead_time * f, opening_time=v.opening_time * f,
+                                closing_time=v.closing_time * f)
+    return dataclasses.replace(circuit, name=f"{circuit.name}-valve{response * 1e3:g}ms", valve=valve)
+
+
+def opening_dips(log: Log) -> list[float]:
+    """Per move that starts after ``REST`` s at rest: the time [s] from its command to the lowest
+    ``FAST`` running mean of the inlet pressure within ``WINDOW`` s (the mean's centre)."""
+    rate = log.sample_rate
+    width = max(1, int(FAST * rate))
+    fast = moving_average(np.nan_to_num(log.channels["p_in"], nan=float(np.nanmedian(log.channels["p_in"]))), width)
+    lag = 0.5 * (width - 1) / rate  # the trailing mean's delay
+    out = []
+    for a, _ in _moves(log.valve_cmd):
+        rest = int(REST * rate)
+        if a < rest or log.valve_cmd[a - rest:a].any() or a + int(WINDOW * rate) > len(fast):
+            continue
+        out.append(float(log.time[a + int(np.argmin(fast[a:a + int(WINDOW * rate)]))] - log.time[a]) - lag)
+    return out
+
+
+def matched_valve(circuit: Circuit, dip: float, supply_pressure: float, seed: int = 1) -> Circuit:
+    """The circuit with its valve's times scaled so that its simulated opening dip (median of
+    :data:`PROBE`'s two) is ``dip`` [s]; the closest end of ``FACTORS`` where none within matches."""
+    v = circuit.valve
+    nominal = v.dead_time + v.opening_time
+
+    def scaled(f):
+        return with_valve_response(circuit, f * nominal)
+
+    def miss(f):
+        log = Plant(scaled(f), supply_pressure=supply_pressure, seed=seed).run(PROBE)[0].as_log("probe")
+        return float(np.median(opening_dips(log))) - dip
+
+    lo, hi = miss(FACTORS[0]), miss(FACTORS[1])
+    if lo >= 0.0 or hi <= 0.0:
+        return scaled(FACTORS[0] if lo >= 0.0 else FACTORS[1])
+    return scaled(brentq(miss, *FACTORS, xtol=0.01, args=()))
+
+
+def circuit_delays(logs: list[Log], circuit: Circuit, pipe: str, seed: int = 1) -> tuple[dict[str, float], Circuit]:
+    """The estimator's valve delays for the circuit with its valve matched to the opening dips of
+    ``logs`` (none: the circuit's valve as given), and that circuit: simulated with a displacement
+    sensor as on a bench, the flow models fitted to the operating points of full strokes at
+    :data:`BENCH_MPA` and the delays identified with them on the working cycle at the logs' median
+    rest pressure (:func:`delays.identify_delays`)."""
+    from hydrapos.calibration.points import calibrate_points
+    from hydrapos.calibration.strokes import points_from_logs
+
+    dips = [d for log in logs for d in opening_dips(log)]
+    holds = [h for log in logs for a, _ in _moves(log.valve_cmd) if np.isfinite(h := _hold_level(log, a))]
+    pressure = float(np.median(holds)) if holds else 20e6
+    matched = matched_valve(circuit, float(np.median(dips)), pressure, seed) if dips else circuit
+    bench = [Plant(matched, supply_pressure=p * 1e6, seed=seed + i).run(STROKES)[0].as_log(f"circuit-{p:g}MPa")
+             for i, p in enumerate(BENCH_MPA)]
+    models = calibrate_points(points_from_logs(bench, matched, pipe), matched).calibration
+    cycle = Plant(matched, supply_pressure=pressure, seed=seed).run(WORKING_CYCLE)[0].as_log("circuit-cycle")
+    found = identify_delays([cycle], models, circuit.cylinder.stroke, pipe)[0].delays
+    return {k: v for k, v in found.items() if k.startswith("delay_")}, matched
+
+
+def with_circuit_delays(calibration: Calibration, logs: list[Log], circuit: Circuit,
+                        pipe: str) -> tuple[Calibration, str]:
+    """``calibration`` with the circuit's valve delays (:func:`circuit_delays`) in place of its
+    own, and one line that says what they came from."""
+    found, matched = circuit_delays(logs, circuit, pipe)
+    v = matched.valve
+    valve = f"dead time {v.dead_time * 1e3:.1f} ms, opening {v.opening_time * 1e3:.1f} ms"
+    said = (f"valve matched to the logs' opening dips ({valve}, closing {v.closing_time * 1e3:.1f} ms); its delays "
+            f"from the circuit: " + ", ".join(f"{k.removeprefix('delay_')} {found[k] * 1e3:.0f} ms" for k in
+                                              ("delay_on", "delay_off", "delay_on_undrained", "delay_on_retract",
+                                               "delay_off_retract", "delay_on_retract_stop") if k in found))
+    source = f"{calibration.source}; valve delays from the circuit, its valve matched to the logs' opening ({valve})"
+    return dataclasses.replace(calibration, delays={**calibration.delays, **found}, source=source), said

@@ -196,11 +196,11 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
         drives.append({d: (models[d].area_in * p_in - models[d].area_out * p_out, dt) for d in DIRECTIONS})
 
     # a move's start delay by where it starts from, as the estimator's (kernel.run): an extension's
-    # own delay_on_undrained and a retraction's from the extended stop, as leads over delay_on
-    # (the leads stay as given: the closures cannot tell them apart from the level. A retraction's
-    # from the stop fitted on its own came out 62 ms ahead on the demo's field logs and 109 ms on
-    # test_closure's, where a sensor finds 48: the closures fix it, delay_off_retract - delay_on_retract
-    # and the one of both from the stop, and the full strokes fix the sum of the two former)
+    # delay_on_undrained and a retraction's from the extended stop, as leads over delay_on. The
+    # leads stay as given: the closures cannot tell a lead from its level (partial moves fix each
+    # group's delay_off - delay_on, the full strokes each group's start, and the level of the
+    # mid-stroke groups is left free: fitted, the retraction's lead came out 62 ms on the demo's
+    # field logs and 109 ms on test_closure's, where a sensor finds 48)
     groups = _start_groups(closures)
     leads = {"undrained": delays.get("delay_on_undrained", on0["extend"]) - on0["extend"],
              "stop": delays.get("delay_on_retract_stop", on0["retract"]) - on0["retract"]}

@@ -41,6 +41,7 @@ REST = 0.5  # s at rest before a move whose opening counts (the supply and hose 
 FACTORS = (0.25, 4.0)  # the valve's times relative to the circuit's, searched within
 STROKES = [Step(0, 1.0), Step(1, 12.0, True), Step(0, 1.0), Step(-1, 30.0, True), Step(0, 1.0)]  # a bench's
 BENCH_MPA = (5.0, 12.0, 20.0, 31.0)  # supply pressures [MPa] of the simulated bench's full strokes
+LOAD = 15e3  # N: the simulated cycle's load, for the stop delays' change with it
 PROBE = [Step(0, 0.6), Step(1, 0.2), Step(0, 0.6), Step(-1, 0.2), Step(0, 0.2)]  # two openings from rest
 
 
@@ -105,8 +106,11 @@ def circuit_delays(logs: list[Log], circuit: Circuit, pipe: str, seed: int = 1) 
     bench = [Plant(matched, supply_pressure=p * 1e6, seed=seed + i).run(STROKES)[0].as_log(f"circuit-{p:g}MPa")
              for i, p in enumerate(BENCH_MPA)]
     models = calibrate_points(points_from_logs(bench, matched, pipe), matched).calibration
-    cycle = Plant(matched, supply_pressure=pressure, seed=seed).run(WORKING_CYCLE)[0].as_log("circuit-cycle")
-    found = identify_delays([cycle], models, circuit.cylinder.stroke, pipe)[0].delays
+    # the cycle without a load and under one: the stop delays' change with the load
+    cycles = [Plant(matched, supply_pressure=pressure, seed=seed + i).run(
+        [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{load / 1e3:g}kN")
+        for i, load in enumerate((0.0, LOAD))]
+    found = identify_delays(cycles, models, circuit.cylinder.stroke, pipe, loads=[0.0, LOAD])[0].delays
     return {k: v for k, v in found.items() if k.startswith("delay_")}, matched
 
 

@@ -199,8 +199,8 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     # delay_on_undrained and a retraction's from the extended stop, as leads over delay_on. The
     # leads stay as given: the closures cannot tell a lead from its level (partial moves fix each
     # group's delay_off - delay_on, the full strokes each group's start, and the level of the
-    # mid-stroke groups is left free: fitted, the retraction's lead came out 62 ms on the demo's
-    # field logs and 109 ms on test_closure's, where a sensor finds 48)
+    # mid-stroke groups is left free: fitted, the retraction's lead came out 62 ms on the estimation
+    # benchmark's field logs and 109 ms on test_closure's, where a sensor finds 48)
     groups = _start_groups(closures)
     leads = {"undrained": delays.get("delay_on_undrained", on0["extend"]) - on0["extend"],
              "stop": delays.get("delay_on_retract_stop", on0["retract"]) - on0["retract"]}

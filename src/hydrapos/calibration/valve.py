@@ -7,14 +7,15 @@ the hose, a fixed time after the command: the valve's dead time and most of its 
 twice its times: 59-60.5 ms). The dip is sharp (within 1.5 ms from move to move), so a log without
 a displacement sensor tells the valve's response. The circuit's valve is scaled (dead time,
 opening and closing time by one factor) until its simulated dip matches the logs', and the
-circuit with that valve runs the working cycle on the simulator with a displacement sensor: the
-estimator's delays are identified on it (:func:`delays.identify_delays`), with the flow models
-of the calibration at hand.
+circuit with that valve is simulated as a bench with a displacement sensor: flow models fitted
+to its full strokes' operating points, and the estimator's delays identified with them on its
+working cycle (:func:`delays.identify_delays`), as on a cylinder with a sensor.
 
 The closures between stops cannot pin the delays themselves: a full stroke fixes its start
-delay only together with k and F (a valley: on the demo's field logs they came out 30-40 ms
-early with k 0.5 % low), and the leads of the starts of their own (the rod-less chamber's state,
-the retraction from the extended stop) not at all.
+delay only together with k and F (a valley: on the estimation benchmark's field logs the
+closures' own came out at 55 ms extending and 139 ms retracting, where a sensor finds 93 and 50),
+and the leads of the starts of their own (the rod-less chamber's state, the retraction from
+the extended stop) not at all.
 
 Assumed: the circuit's hoses, chambers and check valve as given; the valve's dead time, opening
 and closing times scale together (one factor, from the opening's dip).
@@ -28,7 +29,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
-from hydrapos.calibration.model import Calibration
+from hydrapos.calibration.model import Calibration, CalibrationError
 from hydrapos.calibration.strokes import _hold_level, _moves
 from hydrapos.io.tables import Log
 from hydrapos.params import Circuit
@@ -82,12 +83,15 @@ def matched_valve(circuit: Circuit, dip: float, supply_pressure: float, seed: in
 
     def miss(f):
         log = Plant(scaled(f), supply_pressure=supply_pressure, seed=seed).run(PROBE)[0].as_log("probe")
-        return float(np.median(opening_dips(log))) - dip
+        dips = opening_dips(log)
+        if not dips:
+            raise CalibrationError(f"{circuit.name}: its simulated valve opening shows no dip of the inlet pressure")
+        return float(np.median(dips)) - dip
 
     lo, hi = miss(FACTORS[0]), miss(FACTORS[1])
     if lo >= 0.0 or hi <= 0.0:
         return scaled(FACTORS[0] if lo >= 0.0 else FACTORS[1])
-    return scaled(brentq(miss, *FACTORS, xtol=0.01, args=()))
+    return scaled(brentq(miss, *FACTORS, xtol=0.01))
 
 
 def circuit_delays(logs: list[Log], circuit: Circuit, pipe: str, seed: int = 1) -> tuple[dict[str, float], Circuit]:

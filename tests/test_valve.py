@@ -13,6 +13,7 @@ from hydrapos.calibration.valve import matched_valve, opening_dips, with_valve_r
 from hydrapos.control.compare import TRAINING
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.io.tables import Log
+from hydrapos.params import load_preset
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
@@ -38,15 +39,19 @@ def test_opening_dip_by_hand():
     assert opening_dips(_log(t, cmd, p)) == [pytest.approx(0.040, abs=1e-3)]
 
 
-def test_a_slower_valve_is_recovered_from_its_dips(dn20):
-    """The simulator's valve at 100 ms (dead time + opening; the circuit's data say 50 ms): its
-    dips in a working cycle at 22 MPa, matched on the circuit, give the valve back within 5 ms."""
-    truth = with_valve_response(dn20, 0.100)
-    log = Plant(truth, supply_pressure=22e6, seed=4).run(TRAINING)[0].as_log("field", displacement=False)
+@pytest.mark.parametrize("preset, response, supply_mpa", [("paper-dn20", 0.030, 22.0), ("paper-dn20", 0.100, 22.0),
+                                                        ("paper-dn20", 0.150, 6.0), ("paper-dn10", 0.080, 6.0)])
+def test_the_valve_is_recovered_from_its_dips(preset, response, supply_mpa):
+    """The simulator's valve at 30-150 ms (dead time + opening; the circuit's data say 50 ms): its
+    dips in a working cycle, matched on the circuit, give the valve back within 5 % or 3 ms
+    (measured on both presets at 6 and 28 MPa: 30 ms within 2.2 ms, 50-200 ms within 4 %)."""
+    circuit = load_preset(preset)
+    truth = with_valve_response(circuit, response)
+    log = Plant(truth, supply_pressure=supply_mpa * 1e6, seed=4).run(TRAINING)[0].as_log("field", displacement=False)
     dips = opening_dips(log)
     assert len(dips) >= 6 and np.ptp(dips) < 3e-3  # sharp from move to move
-    v = matched_valve(dn20, float(np.median(dips)), 22e6).valve
-    assert v.dead_time + v.opening_time == pytest.approx(0.100, abs=5e-3)
+    v = matched_valve(circuit, float(np.median(dips)), supply_mpa * 1e6).valve
+    assert v.dead_time + v.opening_time == pytest.approx(response, rel=0.05, abs=3e-3)
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
-from hydrapos.calibration.model import Calibration, CalibrationError
+from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.strokes import _hold_level, _moves
 from hydrapos.io.tables import Log
 from hydrapos.params import Circuit
@@ -37,13 +37,15 @@ from hydrapos.sim.plant import Plant, Step
 from hydrapos.sim.sensors import moving_average
 
 FAST = 0.005  # s: running mean of p_in the dip is read from
-WINDOW = 0.1  # s after the command within which the dip is looked for
-REST = 0.5  # s at rest before a move whose opening counts (the supply and hose settled)
+WINDOW = 0.4  # s after the command within which the dip is looked for
+REST = 0.8  # s at rest before a move whose opening counts (the supply settled; a 1 s rest counts)
+LEVEL = 0.5  # s before the command over which the rest level and its scatter are read
+DIP = 6.0  # the dip starts where the running mean falls this many of its standard deviations at rest below the rest
 FACTORS = (0.25, 4.0)  # the valve's times relative to the circuit's, searched within
 STROKES = [Step(0, 1.0), Step(1, 12.0, True), Step(0, 1.0), Step(-1, 30.0, True), Step(0, 1.0)]  # a bench's
 BENCH_MPA = (5.0, 12.0, 20.0, 31.0)  # supply pressures [MPa] of the simulated bench's full strokes
 LOAD = 15e3  # N: the simulated cycle's load, for the stop delays' change with it
-PROBE = [Step(0, 0.6), Step(1, 0.2), Step(0, 0.6), Step(-1, 0.2), Step(0, 0.2)]  # two openings from rest
+PROBE = [Step(0, 1.2), Step(1, 0.6), Step(0, 1.5), Step(-1, 0.6), Step(0, 0.2)]  # two openings from rest
 
 
 def with_valve_response(circuit: Circuit, response: float) -> Circuit:
@@ -57,18 +59,28 @@ def with_valve_response(circuit: Circuit, response: float) -> Circuit:
 
 
 def opening_dips(log: Log) -> list[float]:
-    """Per move that starts after ``REST`` s at rest: the time [s] from its command to the lowest
-    ``FAST`` running mean of the inlet pressure within ``WINDOW`` s (the mean's centre)."""
+    """Per move that starts after ``REST`` s at rest: the time [s] from its command to the dip,
+    the first trough of the ``FAST`` running mean of the inlet pressure (at the mean's centre)
+    once it has fallen ``DIP`` standard deviations below the rest level, within ``WINDOW`` s: the
+    first sample no higher than the ``FAST`` s after it (the ringing's later troughs can be
+    deeper: DN10 retracting at 6 MPa). Moves without such a fall give none."""
     rate = log.sample_rate
     width = max(1, int(FAST * rate))
     fast = moving_average(np.nan_to_num(log.channels["p_in"], nan=float(np.nanmedian(log.channels["p_in"]))), width)
     lag = 0.5 * (width - 1) / rate  # the trailing mean's delay
+    rest, level, window = int(REST * rate), int(LEVEL * rate), int(WINDOW * rate)
     out = []
     for a, _ in _moves(log.valve_cmd):
-        rest = int(REST * rate)
-        if a < rest or log.valve_cmd[a - rest:a].any() or a + int(WINDOW * rate) > len(fast):
+        if a < rest or log.valve_cmd[a - rest:a].any() or a + window > len(fast):
             continue
-        out.append(float(log.time[a + int(np.argmin(fast[a:a + int(WINDOW * rate)]))] - log.time[a]) - lag)
+        before = fast[a - level:a]
+        below = fast[a:a + window] < np.mean(before) - DIP * max(np.std(before), 1e3)
+        if not below.any():
+            continue
+        seg = fast[a + int(np.argmax(below)):a + window]
+        ahead = np.array([seg[i:i + width + 1].min() for i in range(len(seg))])
+        trough = int(np.argmax(seg <= ahead))
+        out.append(float(log.time[a + int(np.argmax(below)) + trough] - log.time[a]) - lag)
     return out
 
 
@@ -81,12 +93,10 @@ def matched_valve(circuit: Circuit, dip: float, supply_pressure: float, seed: in
     def scaled(f):
         return with_valve_response(circuit, f * nominal)
 
-    def miss(f):
+    def miss(f):  # (a valve too slow to open within WINDOW shows no dip: as late as the window)
         log = Plant(scaled(f), supply_pressure=supply_pressure, seed=seed).run(PROBE)[0].as_log("probe")
         dips = opening_dips(log)
-        if not dips:
-            raise CalibrationError(f"{circuit.name}: its simulated valve opening shows no dip of the inlet pressure")
-        return float(np.median(dips)) - dip
+        return (float(np.median(dips)) if dips else WINDOW) - dip
 
     lo, hi = miss(FACTORS[0]), miss(FACTORS[1])
     if lo >= 0.0 or hi <= 0.0:

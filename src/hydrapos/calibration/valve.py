@@ -2,10 +2,10 @@
 delays with that valve: the delays of self-calibration, where no cylinder has a sensor.
 
 When the valve opens, the inlet pressure at the valve dips as the supply's fluid starts into
-the hose, a fixed time after the command: the valve's dead time and most of its opening travel
-(the DN20 preset, its 20 ms + 30 ms valve: 36.5-39.5 ms at 10 and 28 MPa; the same valve at
-twice its times: 59-60.5 ms). The dip is sharp (within 1.5 ms from move to move), so a log without
-a displacement sensor tells the valve's response. The circuit's valve is scaled (dead time,
+the hose, a fixed time after the command: the valve's dead time and part of its opening travel
+(the DN20 preset, its 20 ms + 30 ms valve: 35-37 ms at 6 and 28 MPa; at three times its times:
+78-79 ms). The dip is sharp (within 2.5 ms from move to move), so a log without a displacement
+sensor tells the valve's response (matched, within 4 % over 50-200 ms, 2.2 ms at 30 ms). The circuit's valve is scaled (dead time,
 opening and closing time by one factor) until its simulated dip matches the logs', and the
 circuit with that valve is simulated as a bench with a displacement sensor: flow models fitted
 to its full strokes' operating points, and the estimator's delays identified with them on its

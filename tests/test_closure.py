@@ -71,9 +71,9 @@ def test_measured_detection_lags_against_the_true_arrivals(dn20, logs_and_runs):
 def test_self_calibration_alone_estimates_unseen_partial_moves(dn20, logs_and_runs, supply_mpa, bound_mm):
     """Round trip with no displacement sensor anywhere: calibrate on the logs above, estimate
     an unseen run (other seed and pressure; partial moves, holds, full strokes) against the
-    true stroke. Measured worst: 4.3 mm at 7 MPa and 6.8 mm at 20 MPa with the closures and the
+    true stroke. Measured worst: 4.2 mm at 7 MPa and 6.2 mm at 20 MPa with the closures and the
     circuit's valve delays (with the closures' own delays, the code before: 6.1 / 7.5; at 27 and
-    31.5 MPa 8.3 / 8.1 against 9.5 / 10.4); from the full strokes alone (default delays, a long
+    31.5 MPa 7.7 / 7.5 against 9.5 / 10.4); from the full strokes alone (default delays, a long
     flow window) 10.1 and 21.9 mm."""
     logs, _ = logs_and_runs
     r = Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=77).run(UNSEEN)[0]
@@ -91,8 +91,8 @@ def test_delays_of_a_sensor_cylinder_are_kept_and_only_k_and_f_refitted(dn20, lo
     """A face's workflow, where a few cylinders carry a displacement sensor: the valve delays
     identified on one of them (same valve and hoses, here two sensor logs at 10 and 28 MPa)
     are kept, and this cylinder's k and F come from its own closures. On the unseen run (12 /
-    20 / 27 MPa) the worst error measured 5.8 / 7.5 / 7.4 mm with the sensor's delays against
-    4.7 / 6.8 / 8.3 with the circuit's (self-calibration alone: its valve matched to the logs'
+    20 / 27 MPa) the worst error measured 5.9 / 7.4 / 7.4 mm with the sensor's delays against
+    4.5 / 6.2 / 7.7 with the circuit's (self-calibration alone: its valve matched to the logs'
     opening dips); with the closures' own delays, the code before, 6.3 / 7.5 / 9.5."""
     from hydrapos.calibration.delays import identify_delays
 

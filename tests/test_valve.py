@@ -69,9 +69,9 @@ def worn(dn20):
 def test_self_calibration_on_a_worn_slower_valve(dn20, worn):
     """Round trip: self-calibration given the circuit's data (50 ms valve, nominal k) on the
     worn circuit's logs, an unseen run of the worn circuit at 20 MPa against its true stroke.
-    Measured worst 5.9 mm with the circuit's delays (its valve matched to the dips), 8.5 mm with
-    the closures' own (12 / 27 MPa: 5.3 / 6.3 against 6.6 / 10.4). The flow against the worn
-    circuit's steady model: extending 0.1-0.2 % low, retracting 0.8-1.3 % (the issue's target: 3 %)."""
+    Measured worst 5.4 mm with the circuit's delays (its valve matched to the dips), 8.5 mm with
+    the closures' own (12 / 27 MPa: 4.9 / 6.0 against 6.6 / 10.4). The flow against the worn
+    circuit's steady model: extending 0.0-0.2 % low, retracting 0.7-1.2 % (the issue's target: 3 %)."""
     truth, logs = worn
     cal, _ = self_calibrate(logs, dn20, "DN20")
     assert "valve matched" in cal.source

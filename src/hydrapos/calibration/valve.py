@@ -77,10 +77,10 @@ def opening_dips(log: Log) -> list[float]:
         below = fast[a:a + window] < np.mean(before) - DIP * max(np.std(before), 1e3)
         if not below.any():
             continue
-        seg = fast[a + int(np.argmax(below)):a + window]
+        start = a + int(np.argmax(below))
+        seg = fast[start:a + window]
         ahead = np.array([seg[i:i + width + 1].min() for i in range(len(seg))])
-        trough = int(np.argmax(seg <= ahead))
-        out.append(float(log.time[a + int(np.argmax(below)) + trough] - log.time[a]) - lag)
+        out.append(float(log.time[start + int(np.argmax(seg <= ahead))] - log.time[a]) - lag)
     return out
 
 

@@ -33,11 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.calibration.delays import identify_delays, identify_run_on
+from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays, identify_run_on
 from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
-from hydrapos.calibration.delays import WORKING_CYCLE
 from hydrapos.calibration.valve import with_valve_response
 from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
 from hydrapos.control.loop import run_moves

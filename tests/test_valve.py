@@ -15,14 +15,10 @@ from hydrapos.estimation import StrokeEstimator
 from hydrapos.io.tables import Log
 from hydrapos.params import load_preset
 from hydrapos.physics.operating_point import solve
-from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.plant import Plant
+from test_closure import CYCLE, UNSEEN  # the round trip's field cycle and unseen run
 
 RATE = 2000.0
-CYCLE = [Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
-         Step(0, 1.0), Step(1, 12.0, True), Step(1, 0.4), Step(0, 0.5)]
-UNSEEN = [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), Step(-1, 0.9), Step(0, 0.5),
-          Step(1, 12.0, True), Step(1, 0.3), Step(0, 0.5), Step(-1, 1.2), Step(0, 0.6), Step(-1, 30.0, True),
-          Step(0, 0.3)]
 
 
 def _log(t, cmd, p_in):

@@ -30,7 +30,8 @@ from scipy.optimize import brentq
 
 from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
 from hydrapos.calibration.model import Calibration
-from hydrapos.calibration.strokes import _hold_level, _moves
+from hydrapos.calibration.points import calibrate_points
+from hydrapos.calibration.strokes import _hold_level, _moves, points_from_logs
 from hydrapos.io.tables import Log
 from hydrapos.params import Circuit
 from hydrapos.sim.plant import Plant, Step
@@ -110,9 +111,6 @@ def circuit_delays(logs: list[Log], circuit: Circuit, pipe: str, seed: int = 1) 
     sensor as on a bench, the flow models fitted to the operating points of full strokes at
     :data:`BENCH_MPA` and the delays identified with them on the working cycle at the logs' median
     rest pressure (:func:`delays.identify_delays`)."""
-    from hydrapos.calibration.points import calibrate_points
-    from hydrapos.calibration.strokes import points_from_logs
-
     dips = [d for log in logs for d in opening_dips(log)]
     holds = [h for log in logs for a, _ in _moves(log.valve_cmd) if np.isfinite(h := _hold_level(log, a))]
     pressure = float(np.median(holds)) if holds else 20e6

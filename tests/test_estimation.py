@@ -717,3 +717,21 @@ def test_load_change_runs_switch_the_load_at_the_given_move(dn20):
             i = int(np.argmax(f != 0.0))  # the load's one change: where move 13, the last retraction, begins
             assert np.all(f[:i] == 0.0) and np.all(f[i:] == 20e3)
             assert cmd[i - 1] == 0 and np.all(cmd[i:] == -1)
+
+
+@pytest.mark.parametrize("supply_mpa", [27.0, 31.5])
+def test_the_first_extensions_reading_is_not_the_supply_lines_ringing(dn20, calibration, supply_mpa):
+    """No load, no sensor noise: the first extension from the retracted stop (1.5 s after a 2 s
+    rest). The supply line rings for a few tenths of a second after the valve opens, and the
+    supply relation reads that as flow the model does not see: weighing every sample of the
+    evidence alike, the observer read +4.0 / +2.9 kN at 27 / 31.5 MPa (measured; the load's
+    truth is 0). With each sample weighed 1 - exp(-(t - t0)/0.15 s) from the evidence's start
+    (``load_ramp``) it reads +1.6 / +1.5 kN; within 2.5 kN asserted."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.sim.sensors import SensorSettings
+
+    sched = [Step(0, 2.0), Step(1, 1.5), Step(0, 1.0)]
+    r = Plant(dn20, supply_pressure=supply_mpa * 1e6, seed=1, sensors=SensorSettings(noise=False)).run(sched)[0]
+    est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", settings=EstimatorSettings(observe_load=True))
+    o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+    assert abs(o["load"][-1]) < 2.5e3

@@ -86,10 +86,14 @@ class EstimatorSettings:
       loop, docs/estimation.md. No command pending; the filtered supply drop above
       ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the peak
       of the drop filtered over 0.2 s, from 0.5 s into the move) each sample gives the load at
-      which the cylinder model's flow equals the supply relation's; what was learnt in the last 0.1-0.2 s is
+      which the cylinder model's flow equals the supply relation's, weighed by
+      w = 1 - exp(-(t - t0)/``load_ramp``) from where the evidence starts, t0 (0.15 s: the
+      supply line still rings after the opening. Noise-free on DN20, no load, a first 1.5 s
+      extension from the stop read +3.8 / +4.8 kN at 27 / 31.5 MPa with every sample weighed
+      alike, +1.2 / +1.8 kN with the ramp; 0: no ramp); what was learnt in the last 0.1-0.2 s is
       taken back when the drop stays below that fraction for ``stop_hold`` (not at every
       brief dip of the noise on a small drop) or a stop is detected. A move's
-      samples (once there are 0.2 s of them) update a Kalman filter of the load, of the error
+      samples (once their weights sum to 0.2 s) update a Kalman filter of the load, of the error
       of the hold level the drops are measured from (it moves an extension's load and a
       retraction's in opposite directions, so moves of both directions tell them apart) and of
       the supply relation's error in each direction (one for every move of a direction at a
@@ -157,6 +161,7 @@ class EstimatorSettings:
     load_min_time: float = 0.15
     load_min_time_retract: float | None = 0.5
     load_min_time_mid: float = 0.4  # s: the evidence of a move from mid-stroke starts no earlier (its chamber fills longer)
+    load_ramp: float = 0.15  # s: each sample's evidence weighs 1 - exp(-(t - t0)/load_ramp) from its start t0
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -187,7 +192,7 @@ SETTING_COLUMNS = {
     EK.LOAD_OFF_R: "delay_load_off_retract", EK.HOLD_MEMORY: "hold_memory", EK.HOLD_DRIFT: "hold_drift",
     EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
     EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
-    EK.LOAD_MIN_TIME_MID: "load_min_time_mid",
+    EK.LOAD_MIN_TIME_MID: "load_min_time_mid", EK.LOAD_RAMP: "load_ramp",
 }
 
 

@@ -19,8 +19,8 @@ from numba import njit
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID) = range(56)
-N_PARAM = 56
+ SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID, LOAD_RAMP) = range(57)
+N_PARAM = 57
 P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
@@ -262,7 +262,7 @@ def _make_run(observer):
             sup_g_e, sup_g_r = pr[SUP_G_E], pr[SUP_G_R]
             air, modulus, share_e, share_r, release = pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[RELEASE]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
-            load_sig, sup_err, drop_err = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR]
+            load_sig, sup_err, drop_err, ramp = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR], pr[LOAD_RAMP]
             var0 = load_sig * load_sig
             observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
             st = state[j]
@@ -437,6 +437,7 @@ def _make_run(observer):
                             # what was learnt is taken back only once the drop stays below for
                             # stop_hold (not at the noise's brief dips on a small drop)
                             steady = keep = False
+                            load_t0 = 0.0
                             if observe:
                                 d_lvl += gain_l[i] * (d - d_lvl)
                                 load_t0 = load_t0_e if c > 0.0 else load_t0_r
@@ -475,9 +476,13 @@ def _make_run(observer):
                                 # the load at which the model's flow equals the supply relation's
                                 # (Newton from the current one)
                                 implied = min(max(load + gain * (q - q_s), -load_max), load_max)
-                                st[ACC_N] += 1.0
-                                st[ACC_S] += implied
-                                st[ACC_SS] += implied * implied
+                                # the supply line still rings after the opening: its evidence counts
+                                # in by w = 1 - exp(-(t - t0)/load_ramp) from where the move's evidence
+                                # starts (the weights sum to the samples' effective number)
+                                w = 1.0 - math.exp(-(t_move - load_t0) / ramp) if ramp > 0.0 else 1.0
+                                st[ACC_N] += w
+                                st[ACC_S] += w * implied
+                                st[ACC_SS] += w * implied * implied
                                 # how this sample's load moves with the filter's states (H): with the
                                 # hold level's error, -gain·dq_s/dd, dq_s/dd = 1/(a + 2bQ); with the
                                 # relation's error in this direction (in its standard errors: a relative

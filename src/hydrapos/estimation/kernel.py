@@ -50,7 +50,7 @@ STALLED = 8  # flow stopped far from any stop (a stall or a load): not re-zeroed
 NO_HOLD_REFERENCE = 16  # a move began without a hold before it: no stop detection
 SNAPSHOT = 0.1  # s: the load observer keeps what it learnt only this long after
 T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independent (2 x 70 ms)
-MIN_EVIDENCE = 0.2  # s of steady samples (their weights summed, load_ramp) before a move's evidence counts (its scatter is known)
+MIN_EVIDENCE = 0.2  # s of steady samples (their weights' sum) before a move's evidence counts (its scatter is known)
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
 TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
 MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond which the load has changed
@@ -437,7 +437,7 @@ def _make_run(observer):
                             # what was learnt is taken back only once the drop stays below for
                             # stop_hold (not at the noise's brief dips on a small drop)
                             steady = keep = False
-                            load_t0 = 0.0
+                            load_t0 = 0.0  # (typed for the loop compiled without the observer)
                             if observe:
                                 d_lvl += gain_l[i] * (d - d_lvl)
                                 load_t0 = load_t0_e if c > 0.0 else load_t0_r

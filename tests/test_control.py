@@ -269,7 +269,28 @@ def test_the_sequence_comparison_compounds_a_time_based_miss(dn20, tmp_path):
     assert (tmp_path / "sequence.png").stat().st_size > 0
 
 
-def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
+@pytest.fixture(scope="module")
+def load_lines(dn20, tuned):
+    """``tuned`` with its stop delays as lines in the load, from sensor logs at 0 and 15 kN."""
+    import dataclasses
+
+    from hydrapos.control.compare import TRAINING, TRAINING_LOAD
+
+    logs = [Plant(dn20, supply_pressure=18e6, seed=s).run(
+        [dataclasses.replace(st, external_force=f) for st in TRAINING])[0].as_log() for s, f in ((9, 0.0), (10, TRAINING_LOAD))]
+    return identify_delays(logs, tuned, 0.9, "DN20", loads=[0.0, TRAINING_LOAD])[0]
+
+
+def _retract_under_20_kn(dn20, ctl):
+    """800 -> 300 mm at 20 MPa under 20 kN that no calibration saw (it helps the retraction)."""
+    from hydrapos.control import run_moves
+
+    plant = Plant(dn20, supply_pressure=20e6, x0=0.8, seed=6)
+    plant.run([Step(0, 0.5, external_force=20e3)])
+    return run_moves(plant, ctl, 0.3, external_force=20e3, rest=1.0)[0]
+
+
+def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned, load_lines):
     """What a face's next move starts from: where the estimate ends after a retraction under 20 kN
     (no calibration saw it), 800 -> 300 mm at 20 MPa. The run-on grows with a load that helps a
     retraction (DN20 at 18 MPa: 47 -> 92 ms from 0 to 15 kN), and with stop delays identified from
@@ -277,20 +298,28 @@ def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned):
     stop delays as lines in the load, from a second log at 15 kN, within 0.1 mm (measured; 9 mm
     short before the filling chamber's compression and the start delays by where a move starts
     from were modelled)."""
-    import dataclasses
-
-    from hydrapos.control import run_moves
-    from hydrapos.control.compare import TRAINING, TRAINING_LOAD
-
-    logs = [Plant(dn20, supply_pressure=18e6, seed=s).run(
-        [dataclasses.replace(st, external_force=f) for st in TRAINING])[0].as_log() for s, f in ((9, 0.0), (10, TRAINING_LOAD))]
-    lines = identify_delays(logs, tuned, 0.9, "DN20", loads=[0.0, TRAINING_LOAD])[0]
     left = {}
-    for name, cal in (("unloaded log", tuned), ("load lines", lines)):
-        plant = Plant(dn20, supply_pressure=20e6, x0=0.8, seed=6)
-        plant.run([Step(0, 0.5, external_force=20e3)])
+    for name, cal in (("unloaded log", tuned), ("load lines", load_lines)):
         ctl = PressureBased(cal, 0.9, pipe="DN20", observe_load=True)
-        r = run_moves(plant, ctl, 0.3, external_force=20e3, rest=1.0)[0]
+        r = _retract_under_20_kn(dn20, ctl)
         left[name] = float(ctl.estimator.x[0] - r.final)  # > 0: the estimate ended short (above the piston)
     assert left["unloaded log"] > 10e-3
     assert abs(left["load lines"]) < 2e-3
+
+
+def test_without_a_sensors_run_on_the_lead_follows_the_stop_delays_load_line(dn20, load_lines):
+    """The same retraction, the controller given no run-on of a sensor's (as self-calibration has
+    none): it leads its off command by the stop delay its own estimator follows at the estimated
+    load (identified +2.9 ms/kN retracting: 58 ms more at 20 kN). Leading by the unloaded stop
+    delay instead, the piston runs on past the target by about 58 ms × 0.14 m/s (the steady
+    retraction at 19 MPa under 20 kN) ≈ 8 mm (hand estimate; measured 7.5 mm, and 0.3 mm with the
+    load line)."""
+    assert load_lines.delays["delay_load_off_retract"] > 2e-6  # s/N: what the lead now follows
+    errors = {}
+    for name, slopes in (("none", (0.0, 0.0)), ("stop delays' load line", None)):
+        r = _retract_under_20_kn(dn20, PressureBased(load_lines, 0.9, pipe="DN20", observe_load=True,
+                                                     run_on_per_load=slopes))
+        assert r.status == "done"
+        errors[name] = r.error  # < 0: past the target (retracting)
+    assert errors["none"] < -5e-3
+    assert abs(errors["stop delays' load line"]) < 3e-3

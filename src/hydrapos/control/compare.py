@@ -149,7 +149,8 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
     if strategy == "pressure + load observer":
         return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n, observe_load=True,
                              run_on_per_load=tuning.run_on_per_load)
-    if strategy == "self-calibrated + load observer":  # the delays and run-on from the closures
+    if strategy == "self-calibrated + load observer":  # k, F from the closures, the delays from the
+        # circuit; no sensor's run-on: the lead follows the stop delays' change with the load
         return PressureBased(tuning.self_calibration, stroke, pipe=pipe, n=n, observe_load=True)
     if strategy == "self-calibrated, sensor delays + observer":  # k, F from the closures; the valve's
         # response and its run-on under load from a cylinder with a sensor, the same valve and hoses

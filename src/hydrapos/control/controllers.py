@@ -172,13 +172,15 @@ class PressureBased(_CutOff):
     ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed)."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
-                 observe_load: bool = False, run_on_per_load: tuple[float, float] = (0.0, 0.0), **kw):
+                 observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None, **kw):
         n = kw.get("n", 1)
         settings = EstimatorSettings(observe_load=observe_load)
         self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, settings=settings)
         st = self.estimator.settings
         super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
-        self.run_on_per_load = run_on_per_load  # s/N, extending and retracting
+        # s/N, extending and retracting: given (from sensor logs at two loads), else the stop delays'
+        # change with the load that the calibration's estimator follows (the same valve closing)
+        self.run_on_per_load = run_on_per_load or (st.delay_load_off, st.delay_load_off_retract)
         self._x = np.zeros(n)
         self._v = np.zeros(n)
 

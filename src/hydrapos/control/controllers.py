@@ -169,7 +169,9 @@ class _CutOff(Controller):
 class PressureBased(_CutOff):
     """The paper's controller: the stroke from pressure (a :class:`StrokeEstimator` on the
     calibration), off when it plus speed × the identified off delay reaches the target.
-    ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed)."""
+    ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed);
+    ``run_on_per_load`` [s/N] is how the run-on changes with that load (a sensor log's), by
+    default the calibration's stop delays' change with it."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
                  observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None, **kw):
@@ -180,7 +182,8 @@ class PressureBased(_CutOff):
         super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
         # s/N, extending and retracting: given (from sensor logs at two loads), else the stop delays'
         # change with the load that the calibration's estimator follows (the same valve closing)
-        self.run_on_per_load = run_on_per_load or (st.delay_load_off, st.delay_load_off_retract)
+        self.run_on_per_load = ((st.delay_load_off, st.delay_load_off_retract) if run_on_per_load is None
+                                else run_on_per_load)
         self._x = np.zeros(n)
         self._v = np.zeros(n)
 

@@ -295,7 +295,7 @@ def test_under_a_load_the_estimate_ends_where_the_piston_does(dn20, tuned, load_
     (no calibration saw it), 800 -> 300 mm at 20 MPa. The run-on grows with a load that helps a
     retraction (DN20 at 18 MPa: 47 -> 92 ms from 0 to 15 kN), and with stop delays identified from
     an unloaded sensor log alone the estimate ends 14 mm short of the piston (measured); with the
-    stop delays as lines in the load, from a second log at 15 kN, within 0.1 mm (measured; 9 mm
+    stop delays as lines in the load, from a second log at 15 kN, within 0.2 mm (measured; 9 mm
     short before the filling chamber's compression and the start delays by where a move starts
     from were modelled)."""
     left = {}

@@ -260,6 +260,35 @@ def test_the_stop_delay_changes_with_the_assumed_load_by_hand():
     assert o["x"][-1] == pytest.approx(0.137392 * (1.0 + 0.060 - 0.0005), rel=1e-4)
 
 
+def test_the_run_on_slows_in_the_output_and_ends_where_it_did_by_hand():
+    """After a valve-off the estimate integrates the model's flow at full rate to the stop delay
+    and stops; its output follows a piston that slows instead: full speed v for run_on_hold h
+    after the off command, then v·exp(-(t - h)/tau), tau = delay_off - h (the same distance
+    v·delay_off), the end unchanged. Constant pressures: v = 0.13879 m/s (as above); h = 20 ms,
+    delay_off 60 ms, tau 40 ms. Past the off command, by hand: at 60 ms the output has gone
+    v·(0.020 + 0.040·(1 - e^-1)) = v·0.045285 = 6.285 mm, the integration v·0.060 = 8.327 mm; at
+    100 ms the output v·(0.020 + 0.040·(1 - e^-2)) = v·0.054587 = 7.576 mm (within the gap's
+    release: the same pace, the same distance); 0.5 s after, both v·0.060."""
+    from hydrapos.estimation.estimator import EstimatorSettings
+
+    t = np.arange(0, 4000) * 0.0005
+    cmd = np.where(t < 1.0, 1.0, 0.0)
+    out = {}
+    for hold in (0.02, 10.0):  # 10 s: the shape never starts, the output is the integration
+        settings = EstimatorSettings(delay_on=0.0, delay_off=0.060, run_on_hold=hold)
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, settings=settings)
+        out[hold] = est.update(t, cmd, np.full(4000, 20e6), np.zeros(4000))["x"]
+    off = 2000  # the off command's sample (t = 1.0 s)
+    v = 0.13879
+    x0 = out[0.02][off - 1] + v * 0.0005  # where the piston is at the off command
+    assert out[10.0][off + 120] - x0 == pytest.approx(v * 0.060, abs=2e-4)  # 60 ms: the integration
+    assert out[0.02][off + 120] - x0 == pytest.approx(v * 0.045285, abs=2e-4)  # ... and the output
+    assert out[0.02][off + 200] - x0 == pytest.approx(v * 0.054587, abs=2e-4)
+    assert out[0.02][off + 30] == pytest.approx(out[10.0][off + 30], abs=1e-9)  # full speed to h
+    assert out[0.02][off + 1000] == pytest.approx(out[10.0][off + 1000], abs=1e-6)  # the same end
+    assert np.all(np.diff(out[0.02][off:off + 1000]) >= 0.0)  # it slows, it does not turn back
+
+
 def test_at_a_reversal_the_old_flow_ends_without_the_loads_run_on_by_hand():
     """delay_load_off_retract 2 ms/kN, a 10 kN load, delay_off 40 ms, delay_on 0, 20 MPa:
     retracting Q = 5e-6 sqrt(A1 p_in - F + L) = 5e-6 sqrt(282740) = 2.65867e-3 m3/s, 0.188065 m/s;

@@ -74,6 +74,15 @@ class EstimatorSettings:
       at 30 kN by about a quarter). The start delays change by 0-25 ms, not the same way at
       every pressure (a line in the load made the test runs worse): they stay as they are.
       Loads pulling the rod out were not identified;
+    - ``run_on_hold`` 40 ms: after a valve-off the estimate integrates the model's flow at full
+      rate until the stop delay, while the piston slows from about this long after the command
+      on (the valve's 20 ms dead time and the first half of its 40 ms closing on the presets;
+      the simulated stop at 31.5 MPa extending: full speed ~40 ms, then close to an exponential
+      of 71 ms). The output x follows that shape: the speed at ``run_on_hold`` decaying over
+      delay_off - run_on_hold (so the same distance as that speed to the stop delay), what the
+      integration ran beyond it held back and let go at the same pace. Only the output between
+      the off command and the next: the end of a move, the state, what the controllers and the
+      next move start from, are the integration's;
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady
@@ -162,6 +171,7 @@ class EstimatorSettings:
     load_min_time_retract: float | None = 0.5
     load_min_time_mid: float = 0.4  # s: the evidence of a move from mid-stroke starts no earlier (its chamber fills longer)
     load_ramp: float = 0.15  # s: each sample's evidence weighs 1 - exp(-(t - t0)/load_ramp) from its start t0
+    run_on_hold: float = 0.04  # s after a valve-off the output's run-on keeps full speed, then slows
     load_sigma: float = 15e3
     supply_error: float = 0.01
     supply_drop_error: float = 8e3
@@ -192,7 +202,7 @@ SETTING_COLUMNS = {
     EK.LOAD_OFF_R: "delay_load_off_retract", EK.HOLD_MEMORY: "hold_memory", EK.HOLD_DRIFT: "hold_drift",
     EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
     EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
-    EK.LOAD_MIN_TIME_MID: "load_min_time_mid", EK.LOAD_RAMP: "load_ramp",
+    EK.LOAD_MIN_TIME_MID: "load_min_time_mid", EK.LOAD_RAMP: "load_ramp", EK.RUN_HOLD: "run_on_hold",
 }
 
 

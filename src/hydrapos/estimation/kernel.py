@@ -19,8 +19,8 @@ from numba import njit
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID, LOAD_RAMP) = range(57)
-N_PARAM = 57
+ SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID, LOAD_RAMP, RUN_HOLD) = range(58)
+N_PARAM = 58
 P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
@@ -37,7 +37,12 @@ LAST_DIR = MOVE_FROM_STOP + 1  # the direction of the last move (+1, -1; 0 befor
 REVERSAL = LAST_DIR + 1  # 1 while the latest command reversed a move without a rest
 FILL = REVERSAL + 1  # m of stroke the move's flow still compresses into its chamber before the piston follows
 RUN_ON = FILL + 1  # m (signed) the chamber's expansion still carries the piston after the valve-off
-N_STATE = RUN_ON + 1
+# the run-on's shape in the output (the estimate integrates at full flow to the stop delay; the piston
+# slows from RUN_HOLD after the off command): the direction of the move running on (0: none), its
+# speed at RUN_HOLD [m/s], the distance integrated since [m], the shape's time constant [s], and
+# how far the output x lags the integrated one [m]
+RUN_DIR, RUN_V, RUN_D, RUN_TAU, RUN_GAP = RUN_ON + 1, RUN_ON + 2, RUN_ON + 3, RUN_ON + 4, RUN_ON + 5
+N_STATE = RUN_GAP + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
@@ -263,6 +268,7 @@ def _make_run(observer):
             air, modulus, share_e, share_r, release = pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[RELEASE]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err, ramp = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR], pr[LOAD_RAMP]
+            run_hold = pr[RUN_HOLD]
             var0 = load_sig * load_sig
             observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
             st = state[j]
@@ -291,6 +297,8 @@ def _make_run(observer):
                     cmd_raw = raw
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
+                    st[RUN_DIR] = c if raw == 0.0 and at_stop == 0.0 else 0.0  # a valve-off: the run-on begins
+                    st[RUN_D] = st[RUN_GAP] = 0.0
                 c_new = c
                 if raw != c:
                     # the delays drift with the supply pressure (the hold level before the move), the
@@ -311,6 +319,8 @@ def _make_run(observer):
                     # rod-less chamber to the supply pressure, and the check valve locked it there
                     on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
+                    if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
+                        st[RUN_TAU] = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
                     if c == 0.0:
                         if t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw
@@ -534,13 +544,34 @@ def _make_run(observer):
                                 drive = ain_r * pi - aout_r * po - f_r + load
                                 s_move -= n_r * dx / drive
                         x += dx if c > 0.0 else -dx
+                        if st[RUN_DIR] != 0.0:
+                            if t - t_change < run_hold:
+                                st[RUN_V] = dx / dt
+                            else:
+                                st[RUN_D] += dx
                         # a bias in the flow model accumulates: the uncertainty grows with |dx|,
                         # at the model's own rate, or at 100 % through a dropout
                         sig += (sig_rel if good else 1.0) * dx
                         x = min(max(x, 0.0), stroke)
                 if not good:
                     flag |= BAD_SAMPLE
-                x_out[j, at + i] = x
+                x_o = x
+                if st[RUN_DIR] != 0.0:
+                    # after a valve-off the estimate runs on at the model's flow to the stop delay and
+                    # stops, the piston slows from run_hold on: the output follows a speed decaying from
+                    # the one at run_hold over tau (the same distance at that speed), the integrated
+                    # distance beyond it held back and let go at the same pace (the end unchanged)
+                    s = t - t_change
+                    if at_stop > 0.0:
+                        st[RUN_DIR] = st[RUN_GAP] = 0.0
+                    elif s >= run_hold:
+                        tau = st[RUN_TAU]
+                        ahead = max(st[RUN_D] - st[RUN_V] * tau * (1.0 - math.exp(-(s - run_hold) / tau)), 0.0)
+                        st[RUN_GAP] = ahead if c != 0.0 else min(ahead, st[RUN_GAP] * math.exp(-dt / tau))
+                        if c == 0.0 and st[RUN_GAP] < 1e-7:
+                            st[RUN_DIR] = st[RUN_GAP] = 0.0
+                        x_o = min(max(x - st[RUN_DIR] * st[RUN_GAP], 0.0), stroke)
+                x_out[j, at + i] = x_o
                 sig_out[j, at + i] = min(sig, stroke)
                 q_out[j, at + i] = q
                 load_out[j, at + i] = load

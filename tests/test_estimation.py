@@ -171,22 +171,24 @@ def test_clamped_to_the_stroke():
 
 
 def test_identified_valve_delays_bring_the_error_within_1_percent_of_stroke(dn20, calibration, tmp_path):
-    """Delays identified on two sensor-equipped logs (10 and 28 MPa: each delay a line in the
-    supply pressure) and applied to other pressures, seeds and moves: the stroke error stays
-    within 9 mm (1 % of stroke, issue 4's target at 10-31.5 MPa) at every sample; without them
-    it is about 10-20 mm. Measured: 6.9 / 7.2 / 8.6 mm at 12 / 25 / 31.5 MPa; from one log at
-    18 MPa 6.1 / 7.4 / 9.3 (the start delays drift with the supply pressure: a retraction from
-    mid-stroke's by about -1.5 ms/MPa, docs/estimation.md)."""
-    from hydrapos.calibration.delays import identify_delays
+    """Delays identified on two sensor-equipped logs of the working cycle (10 and 28 MPa: each
+    delay a line in the supply pressure; the cycle has every kind of start the estimator tells
+    apart) and applied to other pressures, seeds and moves: the stroke error stays within 9 mm
+    (1 % of stroke, issue 4's target at 10-31.5 MPa) at every sample; without them it is about
+    10-20 mm. Measured: 3.1 / 4.7 / 4.0 mm at 12 / 25 / 31.5 MPa (4.7 / 6.9 / 8.6 before the
+    output's run-on slowed after the off command: the worst samples were 90 ms after an
+    extension's). From a schedule without a retraction from mid-stroke (SCHEDULE above) that
+    retraction takes the stop's start delay, 101 ms against 50, and misses by up to 9.7 mm."""
+    from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
     from hydrapos.calibration.model import Calibration
     from hydrapos.io import read_log
 
-    paths = [Plant(dn20, supply_pressure=p, seed=s).run(SCHEDULE)[0].to_parquet(tmp_path / f"train{s}.parquet")
+    paths = [Plant(dn20, supply_pressure=p, seed=s).run(WORKING_CYCLE)[0].to_parquet(tmp_path / f"train{s}.parquet")
              for p, s in ((10e6, 9), (28e6, 8))]
     tuned, rms = identify_delays([read_log(path) for path in paths], calibration, 0.9, "DN20")
     assert isinstance(tuned, Calibration) and all(0.03 < v < 0.25 for k, v in tuned.delays.items()
                                                   if k.startswith(("delay_on", "delay_off")))
-    assert rms < 2e-3
+    assert rms < 2.5e-3  # the cycle's own moves, RMS over every sample: 2.0 mm measured
     for supply, seed in ((12e6, 21), (25e6, 22), (31.5e6, 23)):
         r = Plant(dn20, supply_pressure=supply, seed=seed).run(
             [Step(0, 1.0), Step(1, 0.8), Step(0, 0.7), Step(1, 1.1), Step(0, 0.5), Step(-1, 0.9), Step(0, 0.5),

@@ -284,6 +284,7 @@ def _make_run(observer):
                 st[KH] = 1.0
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
+            run_dir, run_v, run_d, run_tau, run_gap = st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP]
             for i in range(m):
                 t = time[i]
                 flag = 0
@@ -297,8 +298,8 @@ def _make_run(observer):
                     cmd_raw = raw
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
-                    st[RUN_DIR] = c if raw == 0.0 and at_stop == 0.0 else 0.0  # a valve-off: the run-on begins
-                    st[RUN_D] = st[RUN_GAP] = 0.0
+                    run_dir = c if raw == 0.0 and at_stop == 0.0 else 0.0  # a valve-off: the run-on begins
+                    run_d = run_gap = 0.0
                 c_new = c
                 if raw != c:
                     # the delays drift with the supply pressure (the hold level before the move), the
@@ -320,7 +321,7 @@ def _make_run(observer):
                     on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
-                        st[RUN_TAU] = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
+                        run_tau = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
                     if c == 0.0:
                         if t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw
@@ -544,11 +545,11 @@ def _make_run(observer):
                                 drive = ain_r * pi - aout_r * po - f_r + load
                                 s_move -= n_r * dx / drive
                         x += dx if c > 0.0 else -dx
-                        if st[RUN_DIR] != 0.0:
+                        if run_dir != 0.0:
                             if t - t_change < run_hold:
-                                st[RUN_V] = dx / dt
+                                run_v = dx / dt
                             else:
-                                st[RUN_D] += dx
+                                run_d += dx
                         # a bias in the flow model accumulates: the uncertainty grows with |dx|,
                         # at the model's own rate, or at 100 % through a dropout
                         sig += (sig_rel if good else 1.0) * dx
@@ -556,21 +557,20 @@ def _make_run(observer):
                 if not good:
                     flag |= BAD_SAMPLE
                 x_o = x
-                if st[RUN_DIR] != 0.0:
+                if run_dir != 0.0:
                     # after a valve-off the estimate runs on at the model's flow to the stop delay and
                     # stops, the piston slows from run_hold on: the output follows a speed decaying from
                     # the one at run_hold over tau (the same distance at that speed), the integrated
                     # distance beyond it held back and let go at the same pace (the end unchanged)
                     s = t - t_change
                     if at_stop > 0.0:
-                        st[RUN_DIR] = st[RUN_GAP] = 0.0
+                        run_dir = run_gap = 0.0
                     elif s >= run_hold:
-                        tau = st[RUN_TAU]
-                        ahead = max(st[RUN_D] - st[RUN_V] * tau * (1.0 - math.exp(-(s - run_hold) / tau)), 0.0)
-                        st[RUN_GAP] = ahead if c != 0.0 else min(ahead, st[RUN_GAP] * math.exp(-dt / tau))
-                        if c == 0.0 and st[RUN_GAP] < 1e-7:
-                            st[RUN_DIR] = st[RUN_GAP] = 0.0
-                        x_o = min(max(x - st[RUN_DIR] * st[RUN_GAP], 0.0), stroke)
+                        ahead = max(run_d - run_v * run_tau * (1.0 - math.exp(-(s - run_hold) / run_tau)), 0.0)
+                        run_gap = ahead if c != 0.0 else min(ahead, run_gap * math.exp(-dt / run_tau))
+                        if c == 0.0 and run_gap < 1e-7:
+                            run_dir = run_gap = 0.0
+                        x_o = min(max(x - run_dir * run_gap, 0.0), stroke)
                 x_out[j, at + i] = x_o
                 sig_out[j, at + i] = min(sig, stroke)
                 q_out[j, at + i] = q
@@ -584,6 +584,7 @@ def _make_run(observer):
             st[P_FAST], st[N_FAST], st[HOLD_VAR] = p_fast, n_fast, hold_var
             st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
             st[POW_INV], st[POW_P] = pw_inv, pw_p
+            st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP] = run_dir, run_v, run_d, run_tau, run_gap
         return -1
 
     return run

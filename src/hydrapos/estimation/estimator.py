@@ -306,8 +306,9 @@ class StrokeEstimator:
         """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N): one
         row per sample with every cylinder's reading, as a stream comes.
 
-        Returns ``x`` [m], ``sigma`` [m], ``flow`` [m³/s], ``load`` [N] (the observer's estimate,
-        + pushes the rod in) and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
+        Returns ``x`` [m] (after a valve-off its run-on slows as a piston does: ``run_on_hold``),
+        ``sigma`` [m], ``flow`` [m³/s], ``load`` [N] (the observer's estimate, + pushes the rod in)
+        and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
         Non-increasing time is an error naming the sample.
         """
         time = np.ascontiguousarray(time, dtype=float)

@@ -210,7 +210,7 @@ class PressureBased(_CutOff):
 
     def _should_stop(self, time, measured):
         # the run-on grows with a load that helps the motion and shrinks with one against it
-        # (identified from sensor logs at two loads); the load is the estimator's
+        # (``run_on_per_load``: a sensor's, or the stop delays' line); the load is the estimator's
         load = self.estimator.state[:, EK.LOAD]
         slope = np.where(self.direction >= 0, self.run_on_per_load[0], self.run_on_per_load[1])
         run_on = np.where(self.direction >= 0, self.run_on[0], self.run_on[1]) + slope * load

@@ -49,8 +49,8 @@ def test_streaming_in_chunks_equals_one_batch(dn20, calibration):
     args = (r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
     whole = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20").update(*args)
     est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20")
-    # 777 and 100 samples: a long chunk is run in stretches of TIME_CHUNK (256), a short one whole
-    cuts = np.cumsum([0] + [777, 100] * (len(r.time) // 877 + 1))
+    # 2100 and 100 samples: a long chunk is run in stretches of TIME_CHUNK (1024), a short one whole
+    cuts = np.cumsum([0] + [2100, 100] * (len(r.time) // 2200 + 1))
     parts = [est.update(*(a[k:k1] for a in args)) for k, k1 in zip(cuts[:-1], cuts[1:]) if k < len(r.time)]
     for key in ("x", "sigma", "flow", "flags"):
         np.testing.assert_array_equal(np.concatenate([p[key] for p in parts]), whole[key])
@@ -141,26 +141,33 @@ def test_a_late_time_error_in_a_long_chunk_changes_nothing():
     est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=2)
     m = 3 * EK.TIME_CHUNK + 5
     t = np.arange(m) * 0.0005
-    t[700] = t[699]
+    t[2000] = t[1999]  # in the second stretch
     before = est.state.copy()
-    with pytest.raises(HydraposError, match=r"sample 700 \(counting from 0\): time 0.3495 s does not follow"):
+    with pytest.raises(HydraposError, match=r"sample 2000 \(counting from 0\): time 0.9995 s does not follow"):
         est.update(t, np.ones((m, 2)), np.full((m, 2), 20e6), np.zeros((m, 2)))
     np.testing.assert_array_equal(est.state, before)
     assert est.samples_seen == 0
 
 
 @settings(max_examples=30, deadline=None)
-@given(m=st.integers(1, 600), n=st.integers(1, 70), k=st.integers(0, 300), dtype=st.sampled_from([float, np.int64]))
-def test_time_major_readings_are_rearranged_exactly(m, n, k, dtype):
-    """The tiled rearrangement into the loop's layout is numpy's transpose of the same rows,
-    whatever the shape against the tile and whatever the readings' number type."""
-    from hydrapos.estimation import kernel as EK
-
-    a = np.arange(m * n, dtype=dtype).reshape(m, n) * 3 - 7
-    k = min(k, m - 1)
-    out = np.empty((n, m - k))
-    EK.cylinder_major(a, k, out)
-    np.testing.assert_array_equal(out, a[k:].T)
+@given(m=st.integers(1, 2500), n=st.integers(1, 20), dtype=st.sampled_from([float, np.int64]),
+       order=st.sampled_from("CF"))
+def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtype, order):
+    """``update`` reads time-major readings in place, stretch by stretch (through their transpose);
+    ``update_by_cylinder`` reads contiguous rows whole. The same readings give the same estimate,
+    whatever the length against the stretch, the number of cylinders, the number type and the
+    memory order the readings come in."""
+    rng = np.random.default_rng(m * 31 + n)
+    t = np.arange(1, m + 1) * 5e-4
+    cmd = np.where(np.arange(m) % 1500 < 700, 1, np.where(np.arange(m) % 1500 < 800, 0, -1))[:, None] * np.ones((1, n))
+    p_in = 20e6 - 2e6 * (cmd != 0) + 1e5 * rng.standard_normal((m, n))
+    p_out = 0.5e6 * (cmd != 0) + 1e5 * rng.standard_normal((m, n))
+    time_major = [np.asarray(a.astype(dtype) if dtype is np.int64 else a, order=order) for a in (cmd, p_in, p_out)]
+    rows = [np.ascontiguousarray(a.T) for a in time_major]
+    a = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=n).update(t, *time_major)
+    b = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=n).update_by_cylinder(t, *rows)
+    for key in ("x", "sigma", "flow", "flags"):
+        np.testing.assert_array_equal(a[key], b[key].T)
 
 
 def test_clamped_to_the_stroke():

@@ -207,10 +207,9 @@ SETTING_COLUMNS = {
 
 
 def _time_major(a, m, n, name) -> np.ndarray:
-    """Readings (M, N), or (M,) for one cylinder, as a 2-D array (M, N) of numbers, not copied."""
-    a = np.asarray(a)
-    if a.dtype.kind not in "biuf":
-        a = a.astype(float)
+    """Readings (M, N), or (M,) for one cylinder, as a C-ordered 2-D float array (M, N): not
+    copied when it is one already (the loop is compiled for that layout, and for its own)."""
+    a = np.ascontiguousarray(a, dtype=float)
     if not (a.shape == (m, n) or (n == 1 and a.shape == (m,))):
         raise HydraposError(f"{name}: expected shape ({m}, {n}) (samples, cylinders){' or (M,)' if n == 1 else ''}, "
                             f"got {a.shape}")
@@ -316,16 +315,11 @@ class StrokeEstimator:
         readings = [_time_major(valve_cmd, m, n, "valve_cmd"), _time_major(p_in, m, n, "p_in"),
                     _time_major(p_out, m, n, "p_out")]
         out = self._outputs((n, m))
-        if m <= EK.TIME_CHUNK:  # a stream's chunk: small enough for numpy's copy, and fewer calls
-            self._run(time, *[np.ascontiguousarray(a.T, dtype=float) for a in readings], out)
-        else:
+        if m > EK.TIME_CHUNK:
             self._check_time(time)  # whole, before the first stretch changes the state
-            for k in range(0, m, EK.TIME_CHUNK):
-                c = min(EK.TIME_CHUNK, m - k)
-                bufs = [np.empty((n, c)) for _ in readings]
-                for a, buf in zip(readings, bufs):
-                    EK.cylinder_major(a, k, buf)
-                self._run(time[k:k + c], *bufs, out, k)
+        for k in range(0, m, EK.TIME_CHUNK):
+            # the loop reads each stretch of the time-major readings in place, through its transpose
+            self._run(time[k:k + EK.TIME_CHUNK], *(a[k:k + EK.TIME_CHUNK].T for a in readings), out, k)
         # the loop's (N, M) outputs as the readings came, (M,) or (M, N)
         return {key: v[0] for key, v in out.items()} if np.ndim(p_in) == 1 else {key: v.T for key, v in out.items()}
 

@@ -593,25 +593,13 @@ def _make_run(observer):
 _run_plain, _run_observed = _make_run(False), _make_run(True)
 
 
-TIME_CHUNK = 256  # samples of time-major readings rearranged at a time (3 x N x 256 doubles stay in cache)
-TILE_SAMPLES, TILE_CYLINDERS = 32, 16  # the rearrangement's tile (the fastest of 16-256 x 8-256 tried)
-
-
-@njit(cache=True)
-def cylinder_major(a, k, out):
-    """``out[j, i] = a[k + i, j]``: samples k, k+1, ... of time-major readings (M, N), as a stream
-    comes, into the loop's cylinder-major layout (N, c), tile by tile so that each tile's rows and
-    columns stay in cache (numpy's copy of a transpose walks one of them a page apart per element:
-    the whole (M, N) -> (N, M) copy took more than half of ``update``'s time on a face's batch).
-    Within a tile each sample's row is read along the cylinders."""
-    n, c = out.shape
-    for i0 in range(0, c, TILE_SAMPLES):
-        i1 = min(i0 + TILE_SAMPLES, c)
-        for j0 in range(0, n, TILE_CYLINDERS):
-            j1 = min(j0 + TILE_CYLINDERS, n)
-            for i in range(i0, i1):
-                for j in range(j0, j1):
-                    out[j, i] = a[k + i, j]
+# samples of time-major readings (M, N) the loop takes at a time, reading them in place through
+# their transpose: a stretch's rows of 3 readings (3 x 1024 cache lines, each holding 8 cylinders'
+# sample) stay in the 1 MB L2 cache while the next 7 cylinders read them. One A/B on
+# benchmarks/estimation.py's synthetic face (1500 x 20 000): 2.2e7 samples/s copying stretches of
+# 256 into the cylinder-major layout first, 3.1e7 / 3.4e7 / 1.2e7 reading stretches of 1024 / 2048 /
+# 4096 in place, 3.5e7 for update_by_cylinder's contiguous rows (a slow day on the VM)
+TIME_CHUNK = 1024
 
 
 @njit(cache=True)
@@ -627,9 +615,10 @@ def _observes(prm):
 
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at=0):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
-    time does not increase. Arrays are cylinder-major, (N, M), the outputs written from their
-    column ``at`` on (a stretch of a longer record): each cylinder runs through its
-    contiguous row with its state in locals; the loop with the observer's code only where a
+    time does not increase. Arrays are indexed [cylinder, sample], (N, M): cylinder-major rows,
+    or the transpose of a stretch of time-major readings (``update``); the outputs are written
+    from their column ``at`` on (a stretch of a longer record). Each cylinder runs through its
+    samples with its state in locals; the loop with the observer's code only where a
     cylinder has the observer on (a supply relation and ``OBSERVE``)."""
     kernel = _run_observed if _observes(prm) else _run_plain
     return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at)

@@ -595,10 +595,10 @@ _run_plain, _run_observed = _make_run(False), _make_run(True)
 
 # samples of time-major readings (M, N) the loop takes at a time, reading them in place through
 # their transpose: a stretch's rows of 3 readings (3 x 1024 cache lines, each holding 8 cylinders'
-# sample) stay in the 1 MB L2 cache while the next 7 cylinders read them. One A/B on
-# benchmarks/estimation.py's synthetic face (1500 x 20 000): 2.2e7 samples/s copying stretches of
-# 256 into the cylinder-major layout first, 3.1e7 / 3.4e7 / 1.2e7 reading stretches of 1024 / 2048 /
-# 4096 in place, 3.5e7 for update_by_cylinder's contiguous rows (a slow day on the VM)
+# sample) stay in the 1 MB L2 cache while the next 7 cylinders read them. On benchmarks/estimation.py's
+# synthetic face (1500 x 20 000, one run, medians of 5) stretches of 256-4096 all gave 3.1-3.6e7
+# samples/s (update_by_cylinder 4.0e7); copying stretches into the cylinder-major layout first, as
+# before, 2.0e7 in another run beside 3.2e7 for this
 TIME_CHUNK = 1024
 
 

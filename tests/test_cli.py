@@ -107,7 +107,7 @@ ERRORS = [
     (["steady"], "give --p-in or --sweep"),
     (["compare", "--quick", "--out", "unused", "--strategy", "pressure-based", "--strategy", "by-guess"],
      "unknown strategy 'by-guess' (known: time-based, pressure-based"),
-    (["compare", "--quick", "--out", "unused", "--rest", "5"], "--rest applies to --sequence only"),
+    (["compare", "--quick", "--out", "unused", "--rest", "-1"], "--rest"),
     (["compare", "--sequence", "--out", "unused", "--rest", "0"], "--rest"),
     (["steady", "--sweep", "5:31.5"], "START:STOP:COUNT"),
     (["steady", "--sweep", "30:5:3"], "START <= STOP"),

@@ -152,6 +152,20 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
         assert (tmp_path / name).exists(), name
 
 
+def test_the_grids_rest_before_a_move_is_the_one_asked_for(dn20):
+    """Each grid move starts after the plant's 0.5 s settle and the rest its controller watches
+    (``compare(rest=...)``, ``--rest``): the loop reads one sample at rest, steps through the
+    rest, then the move's first step, so its trajectory begins two 0.5 ms steps past 0.5 s + rest."""
+    from hydrapos.control.compare import Condition, Tuning, run_group
+
+    cond = Condition(20.0, 0.0, 100.0, 0.0, 1)
+    timed = Tuning(None, (0.2, 0.3), {}, (0.0, 0.0), None, None)  # time-based needs only its speeds
+    for rest in (0.3, 2.0):
+        rows, kept = run_group(("time-based", dn20, [cond], timed, {cond}, rest))
+        assert kept[("time-based", cond)].time[0] == pytest.approx(0.5 + rest + 2 * 5e-4, abs=1e-6)
+        assert rows[0]["status"] == "done"
+
+
 def test_the_load_observer_brings_an_unknown_load_inside_the_target(dn20, tuned):
     """0 -> 400 mm at 10 MPa against 20 kN that the calibration never saw: the plain
     pressure-based controller stops about 20 mm short (the load takes 10 % of its flow); with

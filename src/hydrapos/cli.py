@@ -470,7 +470,8 @@ def _known_strategies(ctx, param, value):
                    "20 kN, on one controller in sequence (as a face runs them) and as single moves "
                    "(sequence.csv, sequence.json, sequence.png; both presets about 13 minutes on 2 cores).")
 @click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help="With --sequence: seconds at rest before each move (default 1, as the grid).")
+              help="Seconds at rest before each move, the controllers watching (their estimators learn the "
+                   "supply's level there), in the grid and with --sequence (default 1).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence, its files).")
 @click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
@@ -496,9 +497,8 @@ def compare_cmd(preset, params_file, quick, sequence, rest, out_dir, strategies)
                    "rest before each; |final error| [mm]")
         click.echo(format_table(figures))
     else:
-        if rest is not None:
-            raise click.UsageError("--rest applies to --sequence only (the grid rests 1 s before each move)")
-        click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES)))
+        click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES,
+                                          rest=1.0 if rest is None else rest)))
     click.echo(f"written to {out_dir}")
 
 

@@ -173,15 +173,16 @@ def settled_plant(circuit: Circuit, supply, x0, loads, seed: int) -> Plant:
 
 def run_group(args) -> tuple[list[dict], dict]:
     """One strategy on conditions that share a circuit and a seed, all at once (a worker's
-    unit of work); the rows, and the moves of the conditions in ``keep``."""
-    strategy, circuit, conds, tuning, keep = args
+    unit of work), each move after ``rest`` seconds at rest watched by the controller; the rows,
+    and the moves of the conditions in ``keep``."""
+    strategy, circuit, conds, tuning, keep, rest = args
     pipe = circuit.pipe_label
     loads = np.array([c.load_kn * 1e3 for c in conds])
     plant = settled_plant(circuit, [c.supply_mpa * 1e6 for c in conds], [c.x0_mm * 1e-3 for c in conds], loads,
                           conds[0].seed)  # settled under its load ...
     ctl = _controller(strategy, circuit, tuning, pipe, len(conds))
     results = run_moves(plant, ctl, np.array([c.target_mm * 1e-3 for c in conds]), external_force=loads,
-                        rest=1.0)  # ... and watched at rest before the move
+                        rest=rest)  # ... and watched at rest before the move
     rows, kept = [], {}
     for c, r in zip(conds, results):
         rows.append({"strategy": strategy, **asdict(c), "final_mm": r.final * 1e3, "error_mm": r.error * 1e3,
@@ -224,8 +225,10 @@ def bands(rows: list[dict]) -> list[dict]:
 
 
 def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers: int | None = None,
-            conditions: list[Condition] | None = None, strategies=STRATEGIES) -> list[dict]:
-    """Run the grid over ``circuits`` (name -> circuit; the quick grid takes the first); write
+            conditions: list[Condition] | None = None, strategies=STRATEGIES, rest: float = 1.0) -> list[dict]:
+    """Run the grid over ``circuits`` (name -> circuit; the quick grid takes the first), each move
+    after ``rest`` seconds at rest that its controller watches (its estimator learns the supply's
+    level there: the longer, the better the load observer's reference); write
     ``runs.csv``, ``summary.json``, ``bands.json`` and the figures (``error_vs_pressure.png``,
     ``error_distribution.png``, ``trajectory.png``) into ``out``; return the summary."""
     import pandas as pd
@@ -243,7 +246,7 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
         made[(name, valve)] = circ = with_valve_response(base, valve * 1e-3) if valve > 0 else base
         tunings[(name, valve)] = calibrate_for(circ, circ.pipe_label)
     keep = {trajectory_condition(conditions)}
-    jobs = [(s, made[k[:2]], conds, tunings[k[:2]], keep) for s in strategies for k, conds in groups.items()]
+    jobs = [(s, made[k[:2]], conds, tunings[k[:2]], keep, rest) for s in strategies for k, conds in groups.items()]
     workers = workers or min(2, os.cpu_count() or 1)
     rows: list[dict] = []
     kept: dict = {}

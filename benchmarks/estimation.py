@@ -127,8 +127,8 @@ def _memory_floor(cmd, p_in, p_out, x, sigma, flow, load, flags):
 
 
 def speed(cal, circuit):
-    """Per input: batch through ``update`` ((M, N) time-major in: the change to the kernel's layout
-    and fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
+    """Per input: batch through ``update`` ((M, N) time-major in, read in place stretch by stretch;
+    fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
     memory) beside the memory floor of its traffic, and streaming in 10 ms chunks through
     ``update``. Medians of 3 (streaming: one pass of 10 s)."""

@@ -469,7 +469,7 @@ def _known_strategies(ctx, param, value):
               help="Instead of the grid: a chain of six moves from the retracted stop at six pressures under 0 and "
                    "20 kN, on one controller in sequence (as a face runs them) and as single moves "
                    "(sequence.csv, sequence.json, sequence.png; both presets about 13 minutes on 2 cores).")
-@click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=None,
+@click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
                    "supply's level there), in the grid and with --sequence (default 1).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
@@ -491,14 +491,13 @@ def compare_cmd(preset, params_file, quick, sequence, rest, out_dir, strategies)
     if sequence:
         from hydrapos.control.sequence import CHAIN_MM, compare_sequence, format_table
 
-        rest = 1.0 if rest is None else rest
         figures = compare_sequence(circuits, out_dir, strategies=strategies or STRATEGIES, rest=rest)
         click.echo(f"moves {' -> '.join(f'{v:g}' for v in CHAIN_MM)} mm from the retracted stop, {rest:g} s at "
                    "rest before each; |final error| [mm]")
         click.echo(format_table(figures))
     else:
         click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES,
-                                          rest=1.0 if rest is None else rest)))
+                                          rest=rest)))
     click.echo(f"written to {out_dir}")
 
 

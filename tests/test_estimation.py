@@ -182,9 +182,10 @@ def test_identified_valve_delays_bring_the_error_within_1_percent_of_stroke(dn20
     delay a line in the supply pressure; the cycle has every kind of start the estimator tells
     apart) and applied to other pressures, seeds and moves: the stroke error stays within 9 mm
     (1 % of stroke, issue 4's target at 10-31.5 MPa) at every sample; without them it is about
-    10-20 mm. Measured: 3.1 / 4.7 / 4.0 mm at 12 / 25 / 31.5 MPa (4.7 / 6.9 / 8.6 before the
+    10-20 mm. Measured: 3.9 / 5.3 / 3.8 mm at 12 / 25 / 31.5 MPa (4.7 / 6.9 / 8.6 before the
     output's run-on slowed after the off command: the worst samples were 90 ms after an
-    extension's). From a schedule without a retraction from mid-stroke (SCHEDULE above) that
+    extension's; 3.1 / 4.7 / 4.0 with the delays fitted to the shaped output, not the
+    integration). From a schedule without a retraction from mid-stroke (SCHEDULE above) that
     retraction takes the stop's start delay, 101 ms against 50, and misses by up to 9.7 mm."""
     from hydrapos.calibration.delays import WORKING_CYCLE, identify_delays
     from hydrapos.calibration.model import Calibration
@@ -410,12 +411,12 @@ def test_the_loop_without_the_observers_code_is_the_loop_with_it_switched_off(dn
     from hydrapos.estimation import kernel as EK
 
     r = Plant(dn20, supply_pressure=12e6, seed=79).run([replace(s, external_force=20e3) for s in SCHEDULE])[0]
-    rows = [np.tile(a, (3, 1)) for a in (r.valve_cmd, r.measured["p_in"], r.measured["p_out"])]
+    rows = [np.tile(np.asarray(a, dtype=float), (3, 1)) for a in (r.valve_cmd, r.measured["p_in"], r.measured["p_out"])]
     est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", n=3,
                                            settings=EstimatorSettings(observe_load=True))
     results = {}
-    for name, kernel, observing in (("plain", EK._run_plain, ()), ("observed", EK._run_observed, ()),
-                                    ("mixed", EK._run_observed, (1,))):
+    for name, kernel, observing in (("plain", EK._kernel(False), ()), ("observed", EK._kernel(True), ()),
+                                    ("mixed", EK._kernel(True), (1,))):
         prm = est.prm.copy()
         prm[:, EK.OBSERVE] = 0.0
         prm[list(observing), EK.OBSERVE] = 1.0

@@ -8,10 +8,11 @@ on the inlet pressure; a load observer on the supply relation; fault flags. The 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 # parameter columns
 (K_E, F_E, N_E, AIN_E, AOUT_E, K_R, F_R, N_R, AIN_R, AOUT_R, STROKE, SIG_REL, P_MAX, TAU_F, TAU_D,
@@ -215,13 +216,24 @@ def release_at(prm, state, direction, target):
     return out
 
 
-def _make_run(observer):
-    """The loop, compiled with the load observer's code (``observer`` True; it runs for the
-    cylinders whose parameters ask for it) or without it: ``observer`` is a constant to the
-    compiler, and the loop without the observer's code keeps more of its state in registers
+# The loop's one signature: arrays of any layout (the C-ordered rows of ``update_by_cylinder``,
+# the F-ordered transposes ``update`` reads in place), the readings and parameters read-only (a
+# log's channels may be), so one compilation serves every caller; numba's lazy dispatch
+# compiled one per combination of layout and writeability it met (~16 s each on this VM).
+_READ2 = types.Array(types.float64, 2, "A", readonly=True)
+_WRITE2 = types.Array(types.float64, 2, "A")
+RUN_SIGNATURE = types.int64(types.Array(types.float64, 1, "A", readonly=True), _READ2, _READ2, _READ2, _READ2,
+                            _WRITE2, _WRITE2, _WRITE2, _WRITE2, _WRITE2, types.Array(types.uint8, 2, "A"), types.int64)
+
+
+@functools.cache
+def _kernel(observer):
+    """The loop, compiled on first use with the load observer's code (``observer`` True; it runs
+    for the cylinders whose parameters ask for it) or without it: ``observer`` is a constant to
+    the compiler, and the loop without the observer's code keeps more of its state in registers
     (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces)."""
 
-    @njit(cache=True, error_model="numpy")
+    @njit(RUN_SIGNATURE, cache=True, error_model="numpy")
     def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at):
         n, m = cmd.shape
         if n == 0 or m == 0:
@@ -590,9 +602,6 @@ def _make_run(observer):
     return run
 
 
-_run_plain, _run_observed = _make_run(False), _make_run(True)
-
-
 # samples of time-major readings (M, N) the loop takes at a time, reading them in place through
 # their transpose: a stretch's rows of 3 readings (3 x 1024 cache lines, each holding 8 cylinders'
 # sample) stay in the 1 MB L2 cache while the next 7 cylinders read them. On benchmarks/estimation.py's
@@ -615,10 +624,11 @@ def _observes(prm):
 
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at=0):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
-    time does not increase. Arrays are indexed [cylinder, sample], (N, M): cylinder-major rows,
+    time does not increase. Arrays (float64; the flags uint8; ``RUN_SIGNATURE``) are indexed
+    [cylinder, sample], (N, M): cylinder-major rows,
     or the transpose of a stretch of time-major readings (``update``); the outputs are written
     from their column ``at`` on (a stretch of a longer record). Each cylinder runs through its
     samples with its state in locals; the loop with the observer's code only where a
     cylinder has the observer on (a supply relation and ``OBSERVE``)."""
-    kernel = _run_observed if _observes(prm) else _run_plain
-    return kernel(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at)
+    return _kernel(bool(_observes(prm)))(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out,
+                                          flags_out, at)

@@ -216,14 +216,21 @@ def release_at(prm, state, direction, target):
     return out
 
 
-# The loop's one signature: arrays of any layout (the C-ordered rows of ``update_by_cylinder``,
-# the F-ordered transposes ``update`` reads in place), the readings and parameters read-only (a
-# log's channels may be), so one compilation serves every caller; numba's lazy dispatch
-# compiled one per combination of layout and writeability it met (~16 s each on this VM).
-_READ2 = types.Array(types.float64, 2, "A", readonly=True)
-_WRITE2 = types.Array(types.float64, 2, "A")
-RUN_SIGNATURE = types.int64(types.Array(types.float64, 1, "A", readonly=True), _READ2, _READ2, _READ2, _READ2,
-                            _WRITE2, _WRITE2, _WRITE2, _WRITE2, _WRITE2, types.Array(types.uint8, 2, "A"), types.int64)
+# The loop's signatures: the readings (N, M) C-ordered rows (``update_by_cylinder``) or the
+# F-ordered transposes ``update`` reads in place, read-only (a log's channels may be: a writable
+# array converts), the rest C-ordered. numba's lazy dispatch compiled one loop per combination of
+# layout and writeability it met, four per variant (64 s in all on this VM, 26 s for these two);
+# one signature for any layout ('A') compiled once (21 s) but ran 1-5 % slower (two runs alternated
+# with the lazy loops in one process, 200 cylinders x 20 000 samples), these two as fast.
+def _signature(layout):
+    reading = types.Array(types.float64, 2, layout, readonly=True)
+    out = types.Array(types.float64, 2, "C")
+    return types.int64(types.Array(types.float64, 1, "C", readonly=True), reading, reading, reading,
+                       types.Array(types.float64, 2, "C", readonly=True), out, out, out, out, out,
+                       types.Array(types.uint8, 2, "C"), types.int64)
+
+
+RUN_SIGNATURES = [_signature("C"), _signature("F")]
 
 
 @functools.cache
@@ -233,7 +240,7 @@ def _kernel(observer):
     the compiler, and the loop without the observer's code keeps more of its state in registers
     (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces)."""
 
-    @njit(RUN_SIGNATURE, cache=True, error_model="numpy")
+    @njit(RUN_SIGNATURES, cache=True, error_model="numpy")
     def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at):
         n, m = cmd.shape
         if n == 0 or m == 0:
@@ -624,7 +631,7 @@ def _observes(prm):
 
 def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at=0):
     """Advance every cylinder through the samples; returns -1, or the first sample index whose
-    time does not increase. Arrays (float64; the flags uint8; ``RUN_SIGNATURE``) are indexed
+    time does not increase. Arrays (float64; the flags uint8; ``RUN_SIGNATURES``) are indexed
     [cylinder, sample], (N, M): cylinder-major rows,
     or the transpose of a stretch of time-major readings (``update``); the outputs are written
     from their column ``at`` on (a stretch of a longer record). Each cylinder runs through its

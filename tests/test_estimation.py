@@ -151,12 +151,13 @@ def test_a_late_time_error_in_a_long_chunk_changes_nothing():
 
 @settings(max_examples=30, deadline=None)
 @given(m=st.integers(1, 2500), n=st.integers(1, 20), dtype=st.sampled_from([float, np.int64]),
-       order=st.sampled_from("CF"))
-def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtype, order):
+       order=st.sampled_from("CF"), read_only=st.booleans())
+def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtype, order, read_only):
     """``update`` reads time-major readings in place, stretch by stretch (through their transpose);
     ``update_by_cylinder`` reads contiguous rows whole. The same readings give the same estimate,
-    whatever the length against the stretch, the number of cylinders, the number type and the
-    memory order the readings come in."""
+    whatever the length against the stretch, the number of cylinders, the number type, the
+    memory order the readings come in and whether they may be written (a log's channels may not:
+    the loop's signatures take read-only readings)."""
     rng = np.random.default_rng(m * 31 + n)
     t = np.arange(1, m + 1) * 5e-4
     cmd = np.where(np.arange(m) % 1500 < 700, 1, np.where(np.arange(m) % 1500 < 800, 0, -1))[:, None] * np.ones((1, n))
@@ -164,6 +165,8 @@ def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtyp
     p_out = 0.5e6 * (cmd != 0) + 1e5 * rng.standard_normal((m, n))
     time_major = [np.asarray(a.astype(dtype) if dtype is np.int64 else a, order=order) for a in (cmd, p_in, p_out)]
     rows = [np.ascontiguousarray(a.T) for a in time_major]
+    for array in [t, *time_major, *rows] if read_only else []:
+        array.flags.writeable = False
     a = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=n).update(t, *time_major)
     b = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=n).update_by_cylinder(t, *rows)
     for key in ("x", "sigma", "flow", "flags"):

@@ -164,9 +164,9 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
         if "x" not in log.channels:
             raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
-    # fitted to the integration, the run-on's shape off (run_on_hold beyond any stop delay): where
+    # fitted to the integration, the run-on's shape off (run_on_hold beyond any stop delay tried): where
     # a move ends and what the controllers lead by are the integration's, not the shaped output's
-    base = EstimatorSettings(**_compression(calibration), run_on_hold=1.0)
+    base = EstimatorSettings(**_compression(calibration), run_on_hold=max_delay + 1.0)
 
     # the moves of OWN_START have their own start delay; their stop delay is their direction's
     # (all end at a rest short of a stop). Where a direction has no other moves, one for all

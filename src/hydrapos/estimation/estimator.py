@@ -82,7 +82,7 @@ class EstimatorSettings:
       delay_off - run_on_hold (so the same distance as that speed to the stop delay), what the
       integration ran beyond it held back and let go at the same pace. Only the output between
       the off command and the next: the end of a move, the state, what the controllers and the
-      next move start from, are the integration's;
+      next move start from, are the integration's (``identify_delays`` fits the delays to it);
     - ``supply_a``, ``supply_b``: the load-independent supply relation (``calibration.supply``).
       With it and ``observe_load`` (off by default; the README has what it does to the
       errors with and without a load) a load observer runs. Where a move is steady

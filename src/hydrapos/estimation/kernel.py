@@ -220,8 +220,8 @@ def release_at(prm, state, direction, target):
 # F-ordered transposes ``update`` reads in place, read-only (a log's channels may be: a writable
 # array converts), the rest C-ordered. numba's lazy dispatch compiled one loop per combination of
 # layout and writeability it met, four per variant (64 s in all on this VM, 26 s for these two);
-# one signature for any layout ('A') compiled once (21 s) but ran 1-5 % slower (two runs alternated
-# with the lazy loops in one process, 200 cylinders x 20 000 samples), these two as fast.
+# one signature for any layout ('A') compiled once (21 s) but ran 4-5 % slower in one of two runs
+# alternated with the lazy loops in one process (200 cylinders x 20 000 samples); these two as fast.
 def _signature(layout):
     reading = types.Array(types.float64, 2, layout, readonly=True)
     out = types.Array(types.float64, 2, "C")

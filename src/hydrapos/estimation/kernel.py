@@ -238,9 +238,17 @@ def _kernel(observer):
     """The loop, compiled on first use with the load observer's code (``observer`` True; it runs
     for the cylinders whose parameters ask for it) or without it: ``observer`` is a constant to
     the compiler, and the loop without the observer's code keeps more of its state in registers
-    (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces)."""
+    (6-8 % faster in one session's A/B on benchmarks/estimation.py's two faces).
 
-    @njit(RUN_SIGNATURES, cache=True, error_model="numpy")
+    ``fastmath={"contract"}`` lets the compiler fuse a multiply and an add into one FMA (one
+    rounding instead of two; no other fast-math licence, so the NaN tests and the order of the
+    operations stay): the chains of dependent arithmetic per sample get shorter, and the estimate
+    moves by rounding only (at most 5e-12 mm over benchmarks/estimation.py's accuracy runs, every
+    figure the same). With that and the outputs' column as an unsigned index (numba wraps a
+    negative index around: a test and a select per store) the loop alone ran 1.27x as fast (two
+    runs alternated with the loop before: 6.5-6.9 against 5.1-5.4e7 samples/s)."""
+
+    @njit(RUN_SIGNATURES, cache=True, error_model="numpy", fastmath={"contract"})
     def run(time, cmd, p_in, p_out, prm, state, x_out, sig_out, q_out, load_out, flags_out, at):
         n, m = cmd.shape
         if n == 0 or m == 0:
@@ -590,11 +598,12 @@ def _kernel(observer):
                         if c == 0.0 and run_gap < 1e-7:
                             run_dir = run_gap = 0.0
                         x_o = min(max(x - run_dir * run_gap, 0.0), stroke)
-                x_out[j, at + i] = x_o
-                sig_out[j, at + i] = min(sig, stroke)
-                q_out[j, at + i] = q
-                load_out[j, at + i] = load
-                flags_out[j, at + i] = flag
+                ia = np.uint64(at + i)  # unsigned: no wraparound test per store
+                x_out[j, ia] = x_o
+                sig_out[j, ia] = min(sig, stroke)
+                q_out[j, ia] = q
+                load_out[j, ia] = load
+                flags_out[j, ia] = flag
             st[X], st[SIG], st[T_LAST], st[CMD], st[P_HOLD], st[P_FILT] = x, sig, t_last, c, p_hold, p_filt
             st[D_SLOW], st[D_PEAK], st[T_MOVE], st[AT_STOP], st[Q_LAST] = d_slow, d_peak, t_move, at_stop, q_last
             st[HAVE_T], st[HAVE_HOLD], st[T_BELOW] = have_t, have_hold, t_below

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
 from pathlib import Path
 
@@ -35,12 +36,33 @@ PRESETS = ("paper-dn20", "paper-dn10")
 LOAD = 20e3  # N: the unknown load of half the evaluation runs
 
 
+def _compile_estimator():
+    """Compile the estimator's loops (both variants, both layouts) into numba's cache."""
+    from hydrapos.estimation import kernel
+
+    kernel._kernel(False)
+    kernel._kernel(True)
+
+
+def _compile_beside():
+    """Start compiling the estimator's loops in a second process while this one simulates the
+    bench sweep (whose simulator compiles on this core): the calibration then loads them from
+    numba's cache. On a first run (an empty cache) the demo took 155 s against 210 s without it
+    (one run each, 2026-12-22); with a warm cache the process only loads them. Both processes
+    compile a loop's signatures in the same order, so numba's cache index stays consistent if
+    they meet."""
+    process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)
+    process.start()
+    return process
+
+
 def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None) -> dict:
     """Run the pipeline into folder ``out``; returns the summary (also ``out/summary.json``).
     ``conditions`` and ``sweep_mpa`` shrink the control grid and the bench sweep (tests)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    compiling = _compile_beside()
     timings = {}
     report = Report("hydrapos demo: pressure-based stroke estimation and position control")
     circuits = {name: load_preset(name) for name in PRESETS}
@@ -147,6 +169,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
               "timings_s": timings}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
     result["report"] = str(report.write(out / "index.html"))
+    compiling.join()  # long done: the estimator ran at step 2
     return result
 
 

@@ -47,8 +47,9 @@ def _compile_estimator():
 def _compile_beside():
     """Start compiling the estimator's loops in a second process while this one simulates the
     bench sweep (whose simulator compiles on this core): the calibration then loads them from
-    numba's cache. On a first run (an empty cache) the demo took 155 s against 210 s without it
-    (one run each, 2026-12-22); with a warm cache the process only loads them. Both processes
+    numba's cache. On a first run (an empty cache) `hydrapos demo` took 132 s by its own timing
+    against 197 s without it (and run_demo 155 s against 210 s; one run each, 2026-12-22); with
+    a warm cache the second process only loads them. Both processes
     compile a loop's signatures in the same order, so numba's cache index stays consistent if
     they meet."""
     process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)

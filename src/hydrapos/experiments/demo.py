@@ -49,9 +49,9 @@ def _compile_beside():
     bench sweep (whose simulator compiles on this core): the calibration then loads them from
     numba's cache. On a first run (an empty cache) `hydrapos demo` took 132 s by its own timing
     against 197 s without it (and run_demo 155 s against 210 s; one run each, 2026-12-22); with
-    a warm cache the second process only loads them. Both processes
-    compile a loop's signatures in the same order, so numba's cache index stays consistent if
-    they meet."""
+    a warm cache the second process only loads them. Both processes add the loops' signatures to
+    numba's cache index in the same order (both variants' are keys of one index, the plain
+    variant's first), so each gets the same data file in both if they meet."""
     process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)
     process.start()
     return process

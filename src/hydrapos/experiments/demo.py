@@ -46,12 +46,12 @@ def _compile_estimator():
 
 def _compile_beside():
     """Start compiling the estimator's loops in a second process while this one simulates the
-    bench sweep (whose simulator compiles on this core): the calibration then loads them from
-    numba's cache. On a first run (an empty cache) `hydrapos demo` took 132 s by its own timing
-    against 197 s without it (and run_demo 155 s against 210 s; one run each, 2026-12-22); with
-    a warm cache the second process only loads them. Both processes add the loops' signatures to
-    numba's cache index in the same order (both variants' are keys of one index, the plain
-    variant's first), so each gets the same data file in both if they meet."""
+    bench sweep (whose simulator compiles on this core); the calibration waits for it and then
+    loads them from numba's cache (waiting, this process never compiles them at the same moment:
+    numba numbers a function's cache files from the index it read, and two processes adding
+    different signatures at once could pair an entry with the other's code). On a first run (an
+    empty cache) `hydrapos demo` took 132 s by its own timing against 197 s without it (one run
+    each, 2026-12-22); with a warm cache the second process only loads them, in a few seconds."""
     process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)
     process.start()
     return process
@@ -81,6 +81,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     # 2-3. calibration and the flow error table
     progress("2/5 calibrating from operating points and by self-calibration ...")
     t = time.perf_counter()
+    compiling.join()
     fits, selfcal, tables = {}, {}, []
     report.heading("1. Calibration from the bench sweep (the paper's Table 8, with leave-one-out)")
     for name, c in circuits.items():
@@ -170,7 +171,6 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
               "timings_s": timings}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
     result["report"] = str(report.write(out / "index.html"))
-    compiling.join()  # long done: the estimator ran at step 2
     return result
 
 

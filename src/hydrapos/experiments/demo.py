@@ -50,8 +50,8 @@ def _compile_beside():
     loads them from numba's cache (waiting, this process never compiles them at the same moment:
     numba numbers a function's cache files from the index it read, and two processes adding
     different signatures at once could pair an entry with the other's code). On a first run (an
-    empty cache) `hydrapos demo` took 132 s by its own timing against 197 s without it (one run
-    each, 2026-12-22); with a warm cache the second process only loads them, in a few seconds."""
+    empty cache) `hydrapos demo` took 141 s by its own timing from a clean clone against 197 s
+    without it (2026-12-22); with a warm cache the second process only loads them, in seconds."""
     process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)
     process.start()
     return process

@@ -1,6 +1,6 @@
 """Speed and accuracy of the stroke estimator, measured on this machine.
 
-    python benchmarks/estimation.py [--json FILE]
+    python benchmarks/estimation.py [--json FILE] [--speed-only]
 
 Prints:
 
@@ -8,7 +8,7 @@ Prints:
   runs): batch samples per second on one core through ``update`` ((M, N) in), through
   ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
-  10 ms chunks as the share of one core;
+  10 ms chunks and one sample per call (a closed loop's way) as the share of one core;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals; no load, an unknown 20 kN
   load, and a load that changes between 0 and 20 kN during the run): the stroke error's worst
@@ -130,8 +130,9 @@ def speed(cal, circuit):
     """Per input: batch through ``update`` ((M, N) time-major in, read in place stretch by stretch;
     fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
-    memory) beside the memory floor of its traffic, and streaming in 10 ms chunks through
-    ``update``. Medians of 3 (streaming: one pass of 10 s)."""
+    memory) beside the memory floor of its traffic, and streaming through ``update`` in 10 ms
+    chunks and one sample per call (as a controller calls it every 0.5 ms). Medians of 3
+    (streaming: one pass, of 10 s in chunks, of 2 s sample by sample)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}
@@ -162,19 +163,27 @@ def speed(cal, circuit):
         for k in range(0, m, chunk):
             est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
         share = (time.perf_counter() - t0) / (m * 5e-4)
+        # a closed loop's way: one sample per call, every control period (2 s of the face)
+        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+        t0 = time.perf_counter()
+        for k in range(4000):
+            est.update(t[k:k + 1], cmd[k:k + 1], p_in[k:k + 1], p_out[k:k + 1])
+        per_sample = (time.perf_counter() - t0) / (4000 * 5e-4)
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
-              f"in 10 ms chunks {100 * share:.1f} % of one core")
+              f"in 10 ms chunks {100 * share:.1f} % of one core, one sample per call (a closed loop) "
+              f"{100 * per_sample:.1f} %")
         figures[label] = {"batch_samples_per_s": batch, "batch_by_cylinder_samples_per_s": by_cylinder,
                           "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
-                          "streaming_core_share": share}
+                          "streaming_core_share": share, "streaming_per_sample_core_share": per_sample}
     return figures
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
+    ap.add_argument("--speed-only", action="store_true", help="measure the speed only, not the accuracy")
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
     cal, tuned, selfcal, sister = calibrate(circuit)
@@ -185,10 +194,10 @@ def main(argv=None):
     d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k.startswith("delay_") and k != "delay_pressure"}
     print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from three sensor logs (10 and 28 "
           f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
-    speeds = speed(cal, circuit)
-    print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
-    acc = measure_accuracy(circuit, cal, tuned, selfcal, sister)
-    figures = {"speed": speeds, "accuracy": acc, "delays_ms": d}
+    figures = {"speed": speed(cal, circuit), "delays_ms": d}
+    if not args.speed_only:
+        print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
+        figures["accuracy"] = measure_accuracy(circuit, cal, tuned, selfcal, sister)
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
     return figures

@@ -201,15 +201,6 @@ def _compression(d, x, stroke, p_hold, load, air, modulus, share_e, share_r, are
     return dv * length
 
 
-@njit(cache=True, inline="always")
-def _compression_of(d, x, p_hold, load, pr):
-    """:func:`_compression` with the cylinder's parameter row ``pr``: read at a move's start or
-    end only, not held in the loop's locals (fewer loads and spills per cylinder and call: a
-    closed loop's one-sample calls 5-14 % faster in three A/B runs, the estimate bit for bit
-    the same)."""
-    return _compression(d, x, pr[STROKE], p_hold, load, pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[AIN_E])
-
-
 @njit(cache=True)
 def release_at(prm, state, direction, target):
     """Per cylinder, how far [m] the filling chamber's expansion will carry a move in
@@ -219,9 +210,9 @@ def release_at(prm, state, direction, target):
     for j in range(n):
         pr, st = prm[j], state[j]
         if pr[MODULUS] > 0.0 and direction[j] != 0.0:
-            out[j] = direction[j] * pr[RELEASE] * _compression_of(
-                direction[j], min(max(target[j], 0.0), pr[STROKE]), st[P_HOLD] if st[HAVE_HOLD] > 0.0 else 0.0,
-                st[LOAD], pr)
+            out[j] = direction[j] * pr[RELEASE] * _compression(
+                direction[j], min(max(target[j], 0.0), pr[STROKE]), pr[STROKE], st[P_HOLD] if st[HAVE_HOLD] > 0.0 else 0.0,
+                st[LOAD], pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[AIN_E])
     return out
 
 
@@ -294,10 +285,14 @@ def _kernel(observer):
             inv_ain_e, inv_ain_r = 1.0 / ain_e, 1.0 / ain_r
             frac, min_drop = pr[STOP_FRAC], pr[STOP_MIN_DROP]
             min_time, stop_sig, stop_hold = pr[STOP_MIN_TIME], pr[STOP_SIGMA], pr[STOP_HOLD]
-            # (the valve delays' and the chamber's parameters are read from pr where a command uses them)
+            on_e0, off_e0, on_r0, off_r0 = pr[DELAY_ON_E], pr[DELAY_OFF_E], pr[DELAY_ON_R], pr[DELAY_OFF_R]
+            on_rs0, on_eu0 = pr[DELAY_ON_RS], pr[DELAY_ON_EU]
+            s_on_e, s_off_e, s_on_r, s_off_r = pr[SLOPE_ON_E], pr[SLOPE_OFF_E], pr[SLOPE_ON_R], pr[SLOPE_OFF_R]
+            p_ref = pr[DELAY_P_REF]
             g_off_e, g_off_r = pr[LOAD_OFF_E], pr[LOAD_OFF_R]
             sup_a, sup_b, load_max, load_step = pr[SUP_A], pr[SUP_B], pr[LOAD_MAX], pr[LOAD_STEP]
             sup_g_e, sup_g_r = pr[SUP_G_E], pr[SUP_G_R]
+            air, modulus, share_e, share_r, release = pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[RELEASE]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err, ramp = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR], pr[LOAD_RAMP]
             run_hold = pr[RUN_HOLD]
@@ -340,18 +335,18 @@ def _kernel(observer):
                     # closed valve. Not at a reversal, where the old side opens to the return at once:
                     # there the old flow ends as soon under a load as without (the simulator's
                     # retraction -> extension at 5.5 and 31.5 MPa, 0 and 20 kN: within 2 ms)
-                    dp_ref = p_hold - pr[DELAY_P_REF] if have_hold > 0.0 else 0.0
+                    dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
                     load_at_rest = load if raw == 0.0 else 0.0
                     # an extension after a retraction from mid-stroke starts later: the rod-less
                     # chamber rests drained below 0 gauge, its air expanded (at the retracted stop
                     # it is no longer than its dead volume; after an extension it is locked full)
                     drained = st[LAST_DIR] < 0.0 and st[REVERSAL] == 0.0 and not (at_stop > 0.0 and x <= 0.0)
-                    on_e = max((pr[DELAY_ON_E] if drained else pr[DELAY_ON_EU]) + pr[SLOPE_ON_E] * dp_ref, 0.0)
-                    off_e = max(pr[DELAY_OFF_E] + pr[SLOPE_OFF_E] * dp_ref + g_off_e * load_at_rest, 0.0)
+                    on_e = max((on_e0 if drained else on_eu0) + s_on_e * dp_ref, 0.0)
+                    off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
                     # a retraction from the extended stop starts apart: reaching the stop filled the
                     # rod-less chamber to the supply pressure, and the check valve locked it there
-                    on_r = max((pr[DELAY_ON_RS] if at_stop > 0.0 and x >= stroke else pr[DELAY_ON_R]) + pr[SLOPE_ON_R] * dp_ref, 0.0)
-                    off_r = max(pr[DELAY_OFF_R] + pr[SLOPE_OFF_R] * dp_ref + g_off_r * load_at_rest, 0.0)
+                    on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
+                    off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
                         run_tau = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
                     if c == 0.0:
@@ -393,7 +388,7 @@ def _kernel(observer):
                         for e in (E_EXT - KM, E_RET - KM):
                             _carry(st, e, rho, rho * rho * st[KP + (N_KF + 1) * e] + (1.0 - rho * rho))
                         st[HOLD_AT_MOVE] = p_hold
-                    if pr[MODULUS] > 0.0 and st[REVERSAL] == 0.0:  # (a reversal: both chambers stay pressurised)
+                    if modulus > 0.0 and st[REVERSAL] == 0.0:  # (a reversal: both chambers stay pressurised)
                         # the filling chamber's fluid is compressed from its rest pressure to the moving
                         # one before the piston follows; after the valve closes part of it expands
                         # into the run-on (_compression). The estimate follows both as the piston
@@ -401,15 +396,15 @@ def _kernel(observer):
                         # and the expansion comes over RUN_ON_TAU after the valve-off, not at once
                         p_h = p_hold if have_hold > 0.0 else 0.0
                         if c != 0.0 and at_stop == 0.0:
-                            filled = _compression_of(c, x, p_h, load, pr) - st[FILL]
-                            st[RUN_ON] = c * pr[RELEASE] * max(filled, 0.0)
+                            filled = _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e) - st[FILL]
+                            st[RUN_ON] = c * release * max(filled, 0.0)
                         if c_new != 0.0:
                             x = min(max(x + st[RUN_ON], 0.0), stroke)  # what is left of the last run-on, at once
                             st[RUN_ON] = 0.0
-                            st[FILL] = _compression_of(c_new, x, p_h, load, pr)
+                            st[FILL] = _compression(c_new, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e)
                     else:
                         st[RUN_ON] = 0.0
-                    if c_new == 0.0 or st[REVERSAL] > 0.0 or pr[MODULUS] <= 0.0:
+                    if c_new == 0.0 or st[REVERSAL] > 0.0 or modulus <= 0.0:
                         st[FILL] = 0.0
                     c = c_new
                     t_move = 0.0

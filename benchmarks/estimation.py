@@ -43,6 +43,7 @@ from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.control.compare import delay_logs, self_calibration_logs
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.estimation import kernel as EK
+from hydrapos.estimation.estimator import EstimatorSettings
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
@@ -131,11 +132,23 @@ def speed(cal, circuit):
     fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
     memory) beside the memory floor of its traffic, and streaming through ``update`` in 10 ms
-    chunks and one sample per call (as a controller calls it every 0.5 ms). Medians of 3
-    (streaming: one pass, of 10 s in chunks, of 2 s sample by sample)."""
+    chunks (with and without the load observer) and one sample per call (as a controller calls
+    it every 0.5 ms). Medians of 3 (streaming: one pass, of 10 s in chunks, of 2 s sample by
+    sample)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}
+
+    def streaming(t, cmd, p_in, p_out, chunk, settings=None):
+        """The share of one core that ``update`` takes in chunks of ``chunk`` samples at 2 kHz
+        (one pass over ``t``; a fresh estimator, its loop already compiled)."""
+        StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n, settings=settings).update(
+            t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled (the observer's loop) before the clock
+        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n, settings=settings)
+        t0 = time.perf_counter()
+        for k in range(0, len(t), chunk):
+            est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
+        return (time.perf_counter() - t0) / (len(t) * 5e-4)
 
     def median_rate(call):
         walls = []
@@ -157,26 +170,18 @@ def speed(cal, circuit):
         _memory_floor(*(np.ascontiguousarray(a[:1, :10]) for a in rows + outs))  # compile (C layout, as timed)
         floor = median_rate(lambda est: _memory_floor(*rows, *outs))
         rows = outs = None  # free their 1.7 GB before the next face
-        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-        chunk = 20  # 10 ms at 2 kHz
-        t0 = time.perf_counter()
-        for k in range(0, m, chunk):
-            est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
-        share = (time.perf_counter() - t0) / (m * 5e-4)
-        # a closed loop's way: one sample per call, every control period (2 s of the face)
-        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
-        t0 = time.perf_counter()
-        for k in range(4000):
-            est.update(t[k:k + 1], cmd[k:k + 1], p_in[k:k + 1], p_out[k:k + 1])
-        per_sample = (time.perf_counter() - t0) / (4000 * 5e-4)
+        share = streaming(t, cmd, p_in, p_out, 20)  # 10 ms chunks at 2 kHz
+        observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
+        per_sample = streaming(t[:4000], cmd, p_in, p_out, 1)  # a closed loop's way, for 2 s of the face
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
-              f"in 10 ms chunks {100 * share:.1f} % of one core, one sample per call (a closed loop) "
-              f"{100 * per_sample:.1f} %")
+              f"in 10 ms chunks {100 * share:.1f} % of one core ({100 * observed:.1f} % with the load observer), one "
+              f"sample per call (a closed loop) {100 * per_sample:.1f} %")
         figures[label] = {"batch_samples_per_s": batch, "batch_by_cylinder_samples_per_s": by_cylinder,
                           "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
-                          "streaming_core_share": share, "streaming_per_sample_core_share": per_sample}
+                          "streaming_core_share": share, "streaming_observer_core_share": observed,
+                          "streaming_per_sample_core_share": per_sample}
     return figures
 
 

@@ -79,7 +79,8 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
     result = run_demo(tmp_path / "report", progress=lambda m: None, conditions=conds, sweep_mpa=(8.0, 16.0, 25.0))
     page = (tmp_path / "report" / "index.html").read_text()
-    assert page.count("data:image/png;base64,") >= 5  # figures embedded ...
+    assert page.count("data:image/png;base64,") >= 6  # figures embedded (the estimation run's among them) ...
+    assert (tmp_path / "report" / "estimation-run.png").stat().st_size > 10_000
     assert "http://" not in page and "https://" not in page and "<script" not in page  # ... nothing fetched
     estimators = {r["estimator"] for r in result["estimation"]}
     assert estimators >= {"self-calibration alone", "self-calibrated, sensor delays", "paper's plain model"}

@@ -104,3 +104,52 @@ def format_errors(rows: list[dict]) -> str:
         lines.append(f"{r['band']:12s} {r['estimator']:54s} {r['runs']:4d} {r['max_mm']:8.1f} {r['p95_mm']:8.1f} "
                      f"{r['target_mm']:7.0f}")
     return "\n".join(lines)
+
+
+def worst_run(runs: list, make) -> SimResult:
+    """The run of ``runs`` whose estimate by ``make()`` strays furthest from the true stroke."""
+    def worst(r):
+        out = make().update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+        return float(np.max(np.abs(out["x"] - r.true["x"])))
+    return max(runs, key=worst)
+
+
+def plot_run(run: SimResult, makers: dict, path, target: float, title: str = ""):
+    """One run as the estimators saw it: the true stroke and each estimate (top), each error with
+    the first observer's ±sigma and the band's target (middle; the paper's plain model, hundreds
+    of mm off, only on top), the true load and each load observer's (bottom). PNG to ``path``."""
+    from hydrapos.report.figures import pyplot, save
+
+    t = run.time
+    outs = {name: make().update(t, run.valve_cmd, run.measured["p_in"], run.measured["p_out"])
+            for name, make in makers.items()}
+    plt = pyplot()
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [2, 2, 1]})
+    ax[0].plot(t, run.true["x"] * 1e3, color="k", lw=1.6, label="true stroke")
+    shaded = False
+    for (name, out), colour in zip(outs.items(), colours):
+        ax[0].plot(t, out["x"] * 1e3, lw=0.9, color=colour, label=name)
+        if name.startswith("paper"):
+            continue
+        err = (out["x"] - run.true["x"]) * 1e3
+        ax[1].plot(t, err, lw=0.9, color=colour, label=f"{name} (worst {np.max(np.abs(err)):.1f} mm)")
+        if "observer" in name:
+            if not shaded:  # the first observer's own uncertainty, about its estimate's error
+                ax[1].fill_between(t, err - out["sigma"] * 1e3, err + out["sigma"] * 1e3, color=colour, alpha=0.15,
+                                   lw=0, label=f"{name}: ± its sigma")
+                shaded = True
+            ax[2].plot(t, out["load"] / 1e3, lw=0.9, color=colour, label=name)
+    for sign in (-1, 1):
+        ax[1].axhline(sign * target * 1e3, color="r", ls="--", lw=0.8, label="target" if sign > 0 else None)
+    ax[2].plot(t, run.true["f_ext"] / 1e3, color="k", lw=1.4, label="true load")
+    ax[0].set_ylabel("stroke [mm]")
+    ax[1].set_ylabel("estimate − true [mm]")
+    ax[2].set_ylabel("load [kN]\n(+ pushes the rod in)")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=10)
+    return save(fig, path)
+

@@ -125,7 +125,16 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     cals = {"operating points + identified delays": tuned, "self-calibration alone": alone,
             "self-calibrated, sensor delays": sister}
     runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
-    acc_rows = accuracy.stroke_errors(runs, accuracy.estimators(main, cals, pipe))
+    makers = accuracy.estimators(main, cals, pipe)
+    acc_rows = accuracy.stroke_errors(runs, makers)
+    # the figure: of the upper band's runs under the load, the one the observer misses most
+    band, observed = "10-31.5 MPa", "operating points + identified delays + load observer"
+    run = accuracy.worst_run([r for r in runs[band] if r.true["f_ext"].max() > 0.0], makers[observed])
+    shown = ("paper's plain model", "operating points + identified delays", observed, "self-calibration alone + load observer")
+    trace_png = accuracy.plot_run(
+        run, {k: makers[k] for k in shown}, out / "estimation-run.png", accuracy.BANDS[band][1],
+        f"{pipe}, {run.metadata['supply_pressure_mpa']:g} MPa, an unknown {LOAD / 1e3:g} kN load: of the {band} runs "
+        "the one the load observer misses most")
     timings["estimation accuracy"] = time.perf_counter() - t
     report.heading(f"2. Stroke estimation ({pipe}): error at every sample of runs the calibration never saw")
     report.paragraph(f"{sum(len(v) for v in runs.values())} runs at pressures between and beyond the calibration's, "
@@ -135,6 +144,8 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     report.table(acc_rows, {"band": "band", "estimator": "estimator", "runs": "runs", "max_mm": "worst [mm]",
                             "p95_mm": "95th pct [mm]", "target_mm": "target [mm]"}, 1,
                  mark=lambda r: "met" if r["max_mm"] <= r["target_mm"] else "miss")
+    report.figure(trace_png, "one run, every sample: the estimates against the true stroke, their errors against the "
+                             "target, and the load the observer reads (the valve's commands move, hold and reverse it)")
 
     # 5. control comparison
     progress(f"4/5 control comparison ({'full' if full else 'quick'} grid) on the simulator ...")

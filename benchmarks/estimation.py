@@ -171,8 +171,8 @@ def speed(cal, circuit):
         floor = median_rate(lambda est: _memory_floor(*rows, *outs))
         rows = outs = None  # free their 1.7 GB before the next face
         share = streaming(t, cmd, p_in, p_out, 20)  # 10 ms chunks at 2 kHz
-        observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
         per_sample = streaming(t[:4000], cmd, p_in, p_out, 1)  # a closed loop's way, for 2 s of the face
+        observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "

@@ -8,7 +8,8 @@ Prints:
   runs): batch samples per second on one core through ``update`` ((M, N) in), through
   ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
-  10 ms chunks and one sample per call (a closed loop's way) as the share of one core;
+  10 ms chunks (with and without the load observer) and one sample per call (a closed loop's
+  way) as the share of one core;
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals; no load, an unknown 20 kN
   load, and a load that changes between 0 and 20 kN during the run): the stroke error's worst
@@ -41,9 +42,8 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.control.compare import delay_logs, self_calibration_logs
-from hydrapos.estimation import StrokeEstimator
+from hydrapos.estimation import EstimatorSettings, StrokeEstimator
 from hydrapos.estimation import kernel as EK
-from hydrapos.estimation.estimator import EstimatorSettings
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset

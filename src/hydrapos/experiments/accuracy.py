@@ -85,13 +85,17 @@ def estimators(circuit: Circuit, calibrations: dict[str, Calibration], pipe: str
     return made
 
 
+def _estimate(make, run: SimResult) -> dict:
+    """A fresh estimator from ``make()`` over the whole of ``run``'s readings."""
+    return make().update(run.time, run.valve_cmd, run.measured["p_in"], run.measured["p_out"])
+
+
 def stroke_errors(runs_by_band: dict[str, list], makers: dict) -> list[dict]:
     """Worst and 95th-percentile stroke error over every sample, per band and estimator."""
     rows = []
     for band, runs in runs_by_band.items():
         for name, make in makers.items():
-            e = np.concatenate([np.abs(make().update(r.time, r.valve_cmd, r.measured["p_in"],
-                                                     r.measured["p_out"])["x"] - r.true["x"]) for r in runs])
+            e = np.concatenate([np.abs(_estimate(make, r)["x"] - r.true["x"]) for r in runs])
             rows.append({"band": band, "estimator": name, "runs": len(runs), "max_mm": float(e.max() * 1e3),
                          "p95_mm": float(np.percentile(e, 95) * 1e3), "target_mm": BANDS[band][1] * 1e3})
     return rows
@@ -108,10 +112,7 @@ def format_errors(rows: list[dict]) -> str:
 
 def worst_run(runs: list, make) -> SimResult:
     """The run of ``runs`` whose estimate by ``make()`` strays furthest from the true stroke."""
-    def worst(r):
-        out = make().update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
-        return float(np.max(np.abs(out["x"] - r.true["x"])))
-    return max(runs, key=worst)
+    return max(runs, key=lambda r: float(np.max(np.abs(_estimate(make, r)["x"] - r.true["x"]))))
 
 
 def plot_run(run: SimResult, makers: dict, path, target: float, title: str = ""):
@@ -121,8 +122,7 @@ def plot_run(run: SimResult, makers: dict, path, target: float, title: str = "")
     from hydrapos.report.figures import pyplot, save
 
     t = run.time
-    outs = {name: make().update(t, run.valve_cmd, run.measured["p_in"], run.measured["p_out"])
-            for name, make in makers.items()}
+    outs = {name: _estimate(make, run) for name, make in makers.items()}
     plt = pyplot()
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [2, 2, 1]})

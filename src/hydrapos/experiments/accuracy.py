@@ -152,4 +152,3 @@ def plot_run(run: SimResult, makers: dict, path, target: float, title: str = "")
         a.legend(fontsize=7, loc="best")
     fig.suptitle(title, fontsize=10)
     return save(fig, path)
-

@@ -7,7 +7,7 @@ fluid's relative volume change (the entrained air's, compressed isothermally, an
 p/E); after the valve closes part of that expands into the run-on. On the simulated DN20 preset
 a move's error at the valve-off grows with the chamber's length by 5.6-7.2 mm per metre
 extending and 8.0-13.8 retracting (10-31.5 MPa, measured against start positions 50-550 and
-350-850 mm, docs/estimation.md): the delays, identified on moves that start at the stops, do
+350-850 mm, docs/estimation-log.md): the delays, identified on moves that start at the stops, do
 not see it. The moving pressure is the inlet chamber's share of p_in in the circuit's steady
 solution (``physics/operating_point.py``); the rest pressure is 0 gauge for the rod chamber
 (open to the return) and the load's for the rod-less chamber (locked by the check valve).

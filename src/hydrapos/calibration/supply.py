@@ -22,7 +22,7 @@ exceeds its piston flow by 1.3 % and an extension's by 0.25 %, and one relation 
 directions read a retraction's load 10-15 kN high there. So Q above is the line's flow,
 Q_line = Q_piston·(1 + g_d·p_in), with g_d = β_d/E, β_d the inlet chamber's share of p_in in the
 circuit's steady solution (``line_factors``; measured on the simulator, the supply flow exceeds
-A·v by 0.5-0.7 % extending and 0.7-1.8 % retracting at 5-31 MPa, docs/estimation.md).
+A·v by 0.5-0.7 % extending and 0.7-1.8 % retracting at 5-31 MPa, docs/estimation-log.md).
 
 Assumptions, named: the supply pressure at rest just before a move is the one during it
 apart from what this cylinder draws (no other consumer on the line moves at the same time,

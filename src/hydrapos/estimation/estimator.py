@@ -92,7 +92,7 @@ class EstimatorSettings:
       relation and the model disagree: on DN20 extending by less than 5 % from 0.3 s on (0.2
       s at 25 MPa), retracting by up to 2.6 times until 0.5 s, as the check valve's pilot
       lifts; the times were chosen by the stroke error of held-out runs in open and closed
-      loop, docs/estimation.md. No command pending; the filtered supply drop above
+      loop, docs/estimation-log.md. No command pending; the filtered supply drop above
       ``load_fraction`` 0.6 of its level, so not running into a stop; the level is the peak
       of the drop filtered over 0.2 s, from 0.5 s into the move) each sample gives the load at
       which the cylinder model's flow equals the supply relation's, weighed by

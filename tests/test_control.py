@@ -152,6 +152,22 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
         assert (tmp_path / name).exists(), name
 
 
+def test_compare_takes_the_tunings_it_is_given_and_calibrates_the_rest(dn20, tmp_path, monkeypatch):
+    """``compare(tunings=...)`` (the demo's, made on its second core) runs the grid with them and
+    calibrates only the circuits they leave out."""
+    from hydrapos.control import compare as C
+
+    timed = C.Tuning(None, (0.2, 0.3), {}, (0.0, 0.0), None, None)  # time-based needs only its speeds
+    called = []
+    monkeypatch.setattr(C, "calibrate_for", lambda circuit, pipe: called.append(circuit.name) or timed)
+    conds = [C.Condition(20.0, 0.0, 100.0, 0.0, 1), C.Condition(20.0, 0.0, 100.0, 0.0, 1, valve_ms=80.0)]
+    given = {("paper-dn20", 0.0): timed, ("paper-dn10", 0.0): None}  # the second is not in the grid: left
+    summary = C.compare({"paper-dn20": dn20}, tmp_path, conditions=conds, strategies=("time-based",), workers=1,
+                        tunings=given)
+    assert called == [f"{dn20.name}-valve80ms"]  # the 80 ms valve's circuit only
+    assert summary[0]["n_runs"] == 2
+
+
 def test_the_grids_rest_before_a_move_is_the_one_asked_for(dn20):
     """Each grid move starts after the plant's 0.5 s settle and the rest its controller watches
     (``compare(rest=...)``, ``--rest``): the loop reads one sample at rest, steps through the

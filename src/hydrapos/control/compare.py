@@ -23,6 +23,7 @@ circuits, one controller of N cylinders), groups spread over the machine's cores
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -225,12 +226,16 @@ def bands(rows: list[dict]) -> list[dict]:
 
 
 def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers: int | None = None,
-            conditions: list[Condition] | None = None, strategies=STRATEGIES, rest: float = 1.0) -> list[dict]:
+            conditions: list[Condition] | None = None, strategies=STRATEGIES, rest: float = 1.0,
+            tunings: dict[tuple[str, float], Tuning] | None = None) -> list[dict]:
     """Run the grid over ``circuits`` (name -> circuit; the quick grid takes the first), each move
     after ``rest`` seconds at rest that its controller watches (its estimator learns the supply's
     level there: the longer, the better the load observer's reference); write
     ``runs.csv``, ``summary.json``, ``bands.json`` and the figures (``error_vs_pressure.png``,
-    ``error_distribution.png``, ``trajectory.png``) into ``out``; return the summary."""
+    ``error_distribution.png``, ``trajectory.png``) into ``out``; return the summary.
+    ``tunings`` (circuit name, valve_ms) -> :func:`calibrate_for` of that circuit with that valve,
+    where a caller has them already (the demo makes the quick grid's on its second core while
+    its first estimates); the others are calibrated here, spread over the cores as the groups are."""
     import pandas as pd
 
     out = Path(out)
@@ -239,22 +244,20 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
     groups: dict[tuple, list[Condition]] = {}
     for c in conditions:
         groups.setdefault((c.circuit, c.valve_ms, c.seed), []).append(c)
-    made: dict[tuple, Circuit] = {}
-    tunings: dict[tuple, Tuning] = {}
-    for name, valve in _progress(dict.fromkeys(k[:2] for k in groups), desc="calibrate", unit="circuit"):
-        base = circuits[name]
-        made[(name, valve)] = circ = with_valve_response(base, valve * 1e-3) if valve > 0 else base
-        tunings[(name, valve)] = calibrate_for(circ, circ.pipe_label)
+    made = {(name, valve): with_valve_response(circuits[name], valve * 1e-3) if valve > 0 else circuits[name]
+            for name, valve in dict.fromkeys(k[:2] for k in groups)}
+    tunings = {k: v for k, v in (tunings or {}).items() if k in made}
+    todo = [k for k in made if k not in tunings]
     keep = {trajectory_condition(conditions)}
-    jobs = [(s, made[k[:2]], conds, tunings[k[:2]], keep, rest) for s in strategies for k, conds in groups.items()]
     workers = workers or min(2, os.cpu_count() or 1)
+    with ProcessPoolExecutor(max_workers=workers) if workers > 1 else contextlib.nullcontext() as pool:
+        tunings.update(zip(todo, _spread(pool, calibrate_for, [(made[k], made[k].pipe_label) for k in todo],
+                                         desc="calibrate", unit="circuit")))
+        jobs = [((s, made[k[:2]], conds, tunings[k[:2]], keep, rest),)
+                for s in strategies for k, conds in groups.items()]
+        parts = _spread(pool, run_group, jobs, desc="compare", unit="group")
     rows: list[dict] = []
     kept: dict = {}
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            parts = list(_progress(pool.map(run_group, jobs), total=len(jobs), desc="compare", unit="group"))
-    else:
-        parts = [run_group(j) for j in _progress(jobs, desc="compare", unit="group")]
     for r, k in parts:
         rows += r
         kept.update(k)
@@ -268,6 +271,16 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
     if kept:
         _figure_trajectory(kept, out / "trajectory.png")
     return summary
+
+
+def _spread(pool, call, args: list[tuple], **kw) -> list:
+    """``call(*a)`` for each ``a`` of ``args``, in order, over ``pool`` where there are two or
+    more (else here), with a progress bar (``kw``) where there is any."""
+    if not args:
+        return []
+    if pool is None or len(args) < 2:
+        return [call(*a) for a in _progress(args, **kw)]
+    return list(_progress(pool.map(call, *zip(*args)), total=len(args), **kw))
 
 
 def _progress(iterable, **kw):

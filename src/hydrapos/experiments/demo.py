@@ -20,13 +20,14 @@ from __future__ import annotations
 import json
 import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points, format_table, write_report
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
-from hydrapos.control.compare import compare, delay_logs, self_calibration_logs
+from hydrapos.control.compare import calibrate_for, compare, delay_logs, self_calibration_logs
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
@@ -37,24 +38,41 @@ LOAD = 20e3  # N: the unknown load of half the evaluation runs
 
 
 def _compile_estimator():
-    """Compile the estimator's loops (both variants, both layouts) into numba's cache."""
+    """Compile the estimator's loops (both variants, both layouts) into numba's cache, and the
+    functions of its kernel that others call directly: which loop a call needs, the chamber's
+    compression (the closures' fill; float64 arguments, as there) and the controllers' release
+    (else both of the control comparison's workers compile it at once)."""
+    import numpy as np
+
     from hydrapos.estimation import kernel
 
     kernel._kernel(False)
     kernel._kernel(True)
+    kernel._observes(np.zeros((1, kernel.N_PARAM)))
+    kernel._compression(1.0, 0.5, 1.0, 20e6, 0.0, 0.005, 2e9, 0.16, 0.87, 1.0)
+    kernel.release_at(np.zeros((1, kernel.N_PARAM)), np.zeros((1, kernel.N_STATE)), np.ones(1), np.ones(1))
 
 
-def _compile_beside():
-    """Start compiling the estimator's loops in a second process while this one simulates the
-    bench sweep (whose simulator compiles on this core); the calibration waits for it and then
-    loads them from numba's cache (waiting, this process never compiles them at the same moment:
-    numba numbers a function's cache files from the index it read, and two processes adding
-    different signatures at once could pair an entry with the other's code). On a first run (an
-    empty cache) `hydrapos demo` took 141 s by its own timing from a clean clone against 197 s
-    without it (2026-12-22); with a warm cache the second process only loads them, in seconds."""
-    process = multiprocessing.get_context("spawn").Process(target=_compile_estimator, daemon=True)
-    process.start()
-    return process
+def _second_core():
+    """A second process for the demo's work that does not wait on this one's. First it compiles
+    the estimator's loops while this one simulates the bench sweep (whose simulator compiles on
+    this core), and the calibration waits for that and then loads them from numba's cache
+    (waiting, the two processes never compile one function at the same moment: numba numbers a
+    function's cache files from the index it read, and two processes adding different signatures
+    at once could pair an entry with the other's code). On a first run (an empty cache) `hydrapos
+    demo` took 141 s by its own timing from a clean clone against 197 s without it (2026-12-22);
+    with a warm cache it only loads them, in seconds. Then it calibrates the second circuit while
+    this process calibrates the first, and the quick grid's controllers (``compare.calibrate_for``)
+    while this one measures the estimation's accuracy: the same computations as on one core, so
+    the same figures."""
+    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _calibrate_circuit(circuit, logs, field):
+    """A circuit's flow models from its bench logs' operating points (the displacement sensor),
+    and its self-calibration from the same logs without the sensor (``field``)."""
+    pipe = circuit.pipe_label
+    return calibrate_points(points_from_logs(logs, circuit, pipe), circuit), self_calibrate(field, circuit, pipe)[0]
 
 
 def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None) -> dict:
@@ -63,7 +81,6 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    compiling = _compile_beside()
     timings = {}
     report = Report("hydrapos demo: pressure-based stroke estimation and position control")
     circuits = {name: load_preset(name) for name in PRESETS}
@@ -72,86 +89,92 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
                      "simulated by hydrapos (the paper's bench data are withheld); every figure is recomputed by "
                      "`hydrapos demo`.", "note")
 
-    # 1. the bench sweep
-    progress("1/5 simulating the bench sweep (full strokes at 5-30 MPa, DN10 and DN20) ...")
-    t = time.perf_counter()
-    sweep = bench_sweep_runs(presets=PRESETS, pressures_mpa=sweep_mpa)
-    timings["bench sweep"] = time.perf_counter() - t
+    with _second_core() as helper:
+        compiling = helper.submit(_compile_estimator)
+        # 1. the bench sweep
+        progress("1/5 simulating the bench sweep (full strokes at 5-30 MPa, DN10 and DN20) ...")
+        t = time.perf_counter()
+        sweep = bench_sweep_runs(presets=PRESETS, pressures_mpa=sweep_mpa)
+        timings["bench sweep"] = time.perf_counter() - t
 
-    # 2-3. calibration and the flow error table
-    progress("2/5 calibrating from operating points and by self-calibration ...")
-    t = time.perf_counter()
-    compiling.join()
-    fits, selfcal, tables = {}, {}, []
-    report.heading("1. Calibration from the bench sweep (the paper's Table 8, with leave-one-out)")
-    for name, c in circuits.items():
-        pipe = c.pipe_label
-        logs = [r.as_log(f"{name}-{p:g}MPa") for n, p, _, r in sweep if n == name]
-        fit = calibrate_points(points_from_logs(logs, c, pipe), c)
-        fits[pipe] = fit
-        selfcal[pipe] = self_calibrate([r.as_log(f"{name}-{p:g}MPa", displacement=False)
-                                        for n, p, _, r in sweep if n == name], c, pipe)[0]
-        tables.append(format_table(fit))
-        png = write_report(fit, out / f"calibration-{pipe}")[1]
-        report.paragraph(f"{pipe}: flow model per direction fitted to the steady strokes (Eq. 31); the form "
-                         "(orifice or free exponent) chosen by leave-one-out.")
-        report.preformatted(format_table(fit))
-        report.figure(png, f"{pipe}: measured against fitted flow, and the relative error per point (Eq. 32)")
-        sc = selfcal[pipe]
-        lines = [f"{m.direction}: k = {m.k:.4g}, F = {m.force / 1e3:.2f} kN; flow at 20 MPa "
-                 f"{float(m.flow(20e6, 0.05e6)) * 60000:.1f} L/min against "
-                 f"{float(fit.calibration.model(pipe, m.direction).flow(20e6, 0.05e6)) * 60000:.1f} L/min "
-                 "from the operating points" for m in sc.models.values()]
-        if sc.supply is not None:
-            lines.append(describe_supply(sc.supply))
-        report.paragraph(f"{pipe} self-calibration from the same logs without the displacement sensor "
-                         f"(full strokes stop to stop, refitted on the closures between stops): "
-                         + "; ".join(lines) + ".")
-    point_rows = [dict(r) for f in fits.values() for r in f.rows]
-    timings["calibration"] = time.perf_counter() - t
+        # 2-3. calibration and the flow error table
+        progress("2/5 calibrating from operating points and by self-calibration ...")
+        t = time.perf_counter()
+        compiling.result()
+        logs = {name: tuple([r.as_log(f"{name}-{p:g}MPa", displacement=sensor) for n, p, _, r in sweep if n == name]
+                            for sensor in (True, False)) for name in circuits}  # with the sensor, without
+        # the other circuits on the second core, then the quick grid's controllers' calibration there
+        beside = {name: helper.submit(_calibrate_circuit, c, *logs[name])
+                  for name, c in circuits.items() if c is not main}
+        tuning = None if full else helper.submit(calibrate_for, main, main.pipe_label)
+        fits, selfcal = {}, {}
+        report.heading("1. Calibration from the bench sweep (the paper's Table 8, with leave-one-out)")
+        for name, c in circuits.items():
+            pipe = c.pipe_label
+            fit, selfcal[pipe] = beside[name].result() if name in beside else _calibrate_circuit(c, *logs[name])
+            fits[pipe] = fit
+            png = write_report(fit, out / f"calibration-{pipe}")[1]
+            report.paragraph(f"{pipe}: flow model per direction fitted to the steady strokes (Eq. 31); the form "
+                             "(orifice or free exponent) chosen by leave-one-out.")
+            report.preformatted(format_table(fit))
+            report.figure(png, f"{pipe}: measured against fitted flow, and the relative error per point (Eq. 32)")
+            sc = selfcal[pipe]
+            lines = [f"{m.direction}: k = {m.k:.4g}, F = {m.force / 1e3:.2f} kN; flow at 20 MPa "
+                     f"{float(m.flow(20e6, 0.05e6)) * 60000:.1f} L/min against "
+                     f"{float(fit.calibration.model(pipe, m.direction).flow(20e6, 0.05e6)) * 60000:.1f} L/min "
+                     "from the operating points" for m in sc.models.values()]
+            if sc.supply is not None:
+                lines.append(describe_supply(sc.supply))
+            report.paragraph(f"{pipe} self-calibration from the same logs without the displacement sensor "
+                             f"(full strokes stop to stop, refitted on the closures between stops): "
+                             + "; ".join(lines) + ".")
+        point_rows = [dict(r) for f in fits.values() for r in f.rows]
+        timings["calibration"] = time.perf_counter() - t
 
-    # 4. stroke-estimation accuracy on the main circuit
-    progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
-    t = time.perf_counter()
-    pipe = main.pipe_label
-    train, loads = delay_logs(main)
-    tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe, loads=loads)[0]
-    field = [r.as_log(f"{main.name}-{p:g}MPa", displacement=False) for n, p, _, r in sweep if n == main.name]
-    field += self_calibration_logs(main)  # the working cycle, no sensor: closures with partial moves
-    alone = self_calibrate(field, main, pipe)[0]
-    # a face's cylinder without a sensor beside one with: k and F from its own closures, the
-    # valve's delays from the sensor cylinder (the same valve and hoses)
-    sister = self_calibrate(field, main, pipe, delays=tuned.delays)[0]
-    cals = {"operating points + identified delays": tuned, "self-calibration alone": alone,
-            "self-calibrated, sensor delays": sister}
-    runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
-    makers = accuracy.estimators(main, cals, pipe)
-    acc_rows = accuracy.stroke_errors(runs, makers)
-    # the figure: of the upper band's runs under the load, the one the observer misses most
-    band, observed = "10-31.5 MPa", "operating points + identified delays + load observer"
-    run = accuracy.worst_run([r for r in runs[band] if r.true["f_ext"].max() > 0.0], makers[observed])
-    shown = ("paper's plain model", "operating points + identified delays", observed, "self-calibration alone + load observer")
-    trace_png = accuracy.plot_run(
-        run, {k: makers[k] for k in shown}, out / "estimation-run.png", accuracy.BANDS[band][1],
-        f"{pipe}, {run.metadata['supply_pressure_mpa']:g} MPa, an unknown {LOAD / 1e3:g} kN load: of the {band} runs "
-        "the one the load observer misses most")
-    timings["estimation accuracy"] = time.perf_counter() - t
-    report.heading(f"2. Stroke estimation ({pipe}): error at every sample of runs the calibration never saw")
-    report.paragraph(f"{sum(len(v) for v in runs.values())} runs at pressures between and beyond the calibration's, "
-                     f"other seeds, partial strokes with holds and reversals, half of them under a {LOAD / 1e3:g} kN "
-                     "load the calibration never saw. Targets: 9 mm (1 % of the stroke) at 10-31.5 MPa, 18 mm at "
-                     "5-10 MPa.")
-    report.table(acc_rows, {"band": "band", "estimator": "estimator", "runs": "runs", "max_mm": "worst [mm]",
-                            "p95_mm": "95th pct [mm]", "target_mm": "target [mm]"}, 1,
-                 mark=lambda r: "met" if r["max_mm"] <= r["target_mm"] else "miss")
-    report.figure(trace_png, "one run, every sample: the estimates against the true stroke, their errors against the "
-                             "target, and the load the observer reads (the valve's commands move, hold and reverse it)")
+        # 4. stroke-estimation accuracy on the main circuit
+        progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
+        t = time.perf_counter()
+        pipe = main.pipe_label
+        train, loads = delay_logs(main)
+        tuned = identify_delays(train, fits[pipe].calibration, main.cylinder.stroke, pipe, loads=loads)[0]
+        # the bench logs without the sensor and the working cycle: closures with partial moves
+        field = logs[main.name][1] + self_calibration_logs(main)
+        alone = self_calibrate(field, main, pipe)[0]
+        # a face's cylinder without a sensor beside one with: k and F from its own closures, the
+        # valve's delays from the sensor cylinder (the same valve and hoses)
+        sister = self_calibrate(field, main, pipe, delays=tuned.delays)[0]
+        cals = {"operating points + identified delays": tuned, "self-calibration alone": alone,
+                "self-calibrated, sensor delays": sister}
+        runs = accuracy.evaluation_runs(main, loads=(0.0, LOAD))
+        makers = accuracy.estimators(main, cals, pipe)
+        acc_rows = accuracy.stroke_errors(runs, makers)
+        # the figure: of the upper band's runs under the load, the one the observer misses most
+        band, observed = "10-31.5 MPa", "operating points + identified delays + load observer"
+        run = accuracy.worst_run([r for r in runs[band] if r.true["f_ext"].max() > 0.0], makers[observed])
+        shown = ("paper's plain model", "operating points + identified delays", observed, "self-calibration alone + load observer")
+        trace_png = accuracy.plot_run(
+            run, {k: makers[k] for k in shown}, out / "estimation-run.png", accuracy.BANDS[band][1],
+            f"{pipe}, {run.metadata['supply_pressure_mpa']:g} MPa, an unknown {LOAD / 1e3:g} kN load: of the {band} runs "
+            "the one the load observer misses most")
+        timings["estimation accuracy"] = time.perf_counter() - t
+        report.heading(f"2. Stroke estimation ({pipe}): error at every sample of runs the calibration never saw")
+        report.paragraph(f"{sum(len(v) for v in runs.values())} runs at pressures between and beyond the calibration's, "
+                         f"other seeds, partial strokes with holds and reversals, half of them under a {LOAD / 1e3:g} kN "
+                         "load the calibration never saw. Targets: 9 mm (1 % of the stroke) at 10-31.5 MPa, 18 mm at "
+                         "5-10 MPa.")
+        report.table(acc_rows, {"band": "band", "estimator": "estimator", "runs": "runs", "max_mm": "worst [mm]",
+                                "p95_mm": "95th pct [mm]", "target_mm": "target [mm]"}, 1,
+                     mark=lambda r: "met" if r["max_mm"] <= r["target_mm"] else "miss")
+        report.figure(trace_png, "one run, every sample: the estimates against the true stroke, their errors against the "
+                                 "target, and the load the observer reads (the valve's commands move, hold and reverse it)")
+        tunings = {} if tuning is None else {(main.name, 0.0): tuning.result()}
 
     # 5. control comparison
     progress(f"4/5 control comparison ({'full' if full else 'quick'} grid) on the simulator ...")
     t = time.perf_counter()
     control_dir = out / "control"
-    summary = compare(circuits if full else {main.name: main}, control_dir, quick=not full, conditions=conditions)
+    summary = compare(circuits if full else {main.name: main}, control_dir, quick=not full, conditions=conditions,
+                      tunings=tunings)
     band_rows = json.loads((control_dir / "bands.json").read_text())
     timings["control comparison"] = time.perf_counter() - t
     report.heading("3. Position control: final error per strategy, in closed loop on the simulator")

@@ -16,6 +16,7 @@ it was sent.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.control.compare import (BANDS, PRESSURES_MPA, STRATEGIES, _controller, _progress, calibrate_for,
+from hydrapos.control.compare import (BANDS, PRESSURES_MPA, STRATEGIES, _controller, _spread, calibrate_for,
                                       settled_plant)
 from hydrapos.control.loop import run_moves, run_sequence
 from hydrapos.params import Circuit
@@ -100,16 +101,13 @@ def compare_sequence(circuits: dict[str, Circuit], out: Path, strategies=STRATEG
         raise ValueError("the chain needs at least one move")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tunings = {name: calibrate_for(c, c.pipe_label)
-               for name, c in _progress(circuits.items(), desc="calibrate", unit="circuit")}
-    jobs = [(s, c, tunings[name], tuple(chain), tuple(pressures), tuple(loads_kn), rest, seq)
-            for name, c in circuits.items() for s in strategies for seq in (False, True)]
     workers = workers or min(2, os.cpu_count() or 1)
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            parts = list(_progress(pool.map(run_chain, jobs), total=len(jobs), desc="sequence", unit="group"))
-    else:
-        parts = [run_chain(j) for j in _progress(jobs, desc="sequence", unit="group")]
+    with ProcessPoolExecutor(max_workers=workers) if workers > 1 else contextlib.nullcontext() as pool:
+        tunings = dict(zip(circuits, _spread(pool, calibrate_for, [(c, c.pipe_label) for c in circuits.values()],
+                                             desc="calibrate", unit="circuit")))
+        jobs = [((s, c, tunings[name], tuple(chain), tuple(pressures), tuple(loads_kn), rest, seq),)
+                for name, c in circuits.items() for s in strategies for seq in (False, True)]
+        parts = _spread(pool, run_chain, jobs, desc="sequence", unit="group")
     rows = [r for part in parts for r in part]
     pd.DataFrame(rows).to_csv(out / "sequence.csv", index=False, float_format="%.4f")
     figures = table(rows)

@@ -161,6 +161,22 @@ def test_step_api_has_the_same_physics_as_a_run(dn20):
     np.testing.assert_allclose(xs, ran.true["x"], rtol=0, atol=1e-12)
 
 
+def test_step_api_flowmeter_reads_the_mean_of_the_last_response_time(dn20):
+    """The flowmeter of ``Plant.step`` (a running window) against the plain mean of the true
+    return flow over its last 0.05 s (100 samples, 0 before the first step), noise off, over
+    three windows' wrap-arounds and a valve switching inside them."""
+    plant = Plant(dn20, supply_pressure=15 * MPA, sensors=SensorSettings(noise=False, flow_response_time=0.05))
+    true, read = [], []
+    for k in range(350):
+        r = plant.step(1 if 50 <= k < 220 else 0)
+        true.append(r.true["q_return_valve"][0])
+        read.append(r.measured["flow"][0])
+    padded = np.concatenate([np.zeros(99), true])
+    expected = [padded[k:k + 100].mean() for k in range(350)]
+    assert max(np.abs(expected)) > 5 * LPM  # the valve moved fluid (8 L/min at the most): the test can fail
+    np.testing.assert_allclose(read, expected, rtol=0, atol=1e-12 * max(np.abs(expected)))
+
+
 def test_circuits_with_different_parameters_run_together(dn10, dn20):
     sched = [Step(0, 0.1), Step(1, 0.5)]
     both = Plant([dn10, dn20], supply_pressure=[10 * MPA, 25 * MPA]).run(sched)

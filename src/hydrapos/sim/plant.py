@@ -131,8 +131,12 @@ class Plant:
         self.ring_pos = np.zeros(count, dtype=np.int64)
         self.clock = np.zeros(count)
         self.stats = np.zeros((count, 3), dtype=np.int64)
+        # the flowmeter's memory for step(): its last window of true flows (0 before the first
+        # step), their running sum, summed afresh at each wrap so that rounding does not add up
         window = max(1, int(round(self.sensors.flow_response_time * self.settings.sample_rate)))
-        self._flow_history = np.zeros((count, window - 1))  # the flowmeter's memory for step()
+        self._flow_window = np.zeros((count, window))
+        self._flow_sum = np.zeros(count)
+        self._flow_at = 0
 
     @property
     def n(self) -> int:
@@ -171,9 +175,14 @@ class Plant:
                               fext[:, None], np.ones(self.n, np.int64), 1)
         true = _true_signals(out[:, 0, :])
         raw = {k: v[:, None] for k, v in true.items()}
-        meas = measure(raw, self.sensors, self.rng, self.settings.sample_rate, self._flow_history)
-        if self._flow_history.shape[1]:
-            self._flow_history = np.concatenate([self._flow_history[:, 1:], raw["q_return_valve"]], axis=1)
+        q, at = true["q_return_valve"], self._flow_at
+        self._flow_sum += q - self._flow_window[:, at]
+        self._flow_window[:, at] = q
+        self._flow_at = (at + 1) % self._flow_window.shape[1]
+        if self._flow_at == 0:
+            self._flow_sum = self._flow_window.sum(axis=1)
+        meas = measure(raw, self.sensors, self.rng, self.settings.sample_rate,
+                       (self._flow_sum / self._flow_window.shape[1])[:, None])
         return Readings(self.clock.copy(), cmd.copy(), {k: v[:, 0] for k, v in meas.items()}, true)
 
     def run(self, schedule: Sequence[Step] | Sequence[Sequence[Step]], metadata: dict | None = None) -> list[SimResult]:

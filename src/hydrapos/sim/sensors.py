@@ -85,11 +85,13 @@ def moving_average(signal: np.ndarray, window: int, history: np.ndarray | None =
 
 
 def measure(true: dict[str, np.ndarray], settings: SensorSettings, rng: np.random.Generator,
-            sample_rate: float, flow_history: np.ndarray | None = None) -> dict[str, np.ndarray]:
+            sample_rate: float, flow_mean: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Sensor readings (SI) from true signals; arrays of any shape, time on the last axis.
 
     ``true`` holds the pressures named in :data:`PRESSURE_CHANNELS`, ``q_return_valve``
-    (the flow through the valve's T port) and ``x``.
+    (the flow through the valve's T port) and ``x``. ``flow_mean``: the flowmeter's mean of
+    that flow over its response time where the caller keeps it running (``Plant.step``, a
+    sample at a time); else it is taken along the last axis.
     """
     out: dict[str, np.ndarray] = {}
     shape = np.shape(true["x"])
@@ -100,7 +102,8 @@ def measure(true: dict[str, np.ndarray], settings: SensorSettings, rng: np.rando
 
     for channel, key in PRESSURE_CHANNELS.items():
         out[channel] = np.clip(true[key] + gauss(settings.pressure_sigma), 0.0, settings.pressure_range)
-    window = max(1, int(round(settings.flow_response_time * sample_rate)))
-    out["flow"] = moving_average(true["q_return_valve"], window, flow_history) + gauss(settings.flow_sigma)
+    if flow_mean is None:
+        flow_mean = moving_average(true["q_return_valve"], max(1, int(round(settings.flow_response_time * sample_rate))))
+    out["flow"] = flow_mean + gauss(settings.flow_sigma)
     out["x"] = true["x"] + gauss(settings.displacement_sigma)
     return out

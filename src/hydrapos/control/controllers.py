@@ -85,9 +85,11 @@ class Controller:
     def _begin(self) -> None:
         """Subclass hook at the start of a move."""
 
-    def _faults(self, measured: dict) -> np.ndarray:
-        """Per cylinder: '' or what is wrong with its readings (frozen counts kept every sample)."""
-        found = np.full(self.n, "", dtype=object)
+    def _faults(self, measured: dict) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per cylinder, whether its readings are wrong, and what is wrong ('' where nothing; None
+        where nothing is wrong with any: the words are made only for a fault). The frozen counts
+        are kept every sample."""
+        wrong, found = np.zeros(self.n, dtype=bool), None
         for ch in self.channels:
             v = np.broadcast_to(np.asarray(measured[ch], dtype=float), (self.n,))
             lo, hi = (P_RANGE if ch.startswith("p_") else (-0.05, self.stroke + 0.05))
@@ -98,14 +100,18 @@ class Controller:
             # sensor (the full grid's DN10 runs faulted on it)
             frozen = (self._same[ch] >= FROZEN_SAMPLES) & (v != 0.0)
             bad = ~np.isfinite(v) | ~((v >= lo) & (v <= hi)) | frozen
-            for i in np.flatnonzero(bad & (found == "")):  # the words only where something is wrong
+            if not bad.any():
+                continue
+            found = np.full(self.n, "", dtype=object) if found is None else found
+            for i in np.flatnonzero(bad & ~wrong):  # the first channel found wrong names it
                 if not np.isfinite(v[i]):
                     found[i] = f"{ch} is NaN"
                 elif not lo <= v[i] <= hi:
                     found[i] = f"{ch} = {v[i]:g} is out of range"
                 else:
                     found[i] = f"{ch} is frozen at {v[i]:g}"
-        return found
+            wrong |= bad
+        return wrong, found
 
     def command(self, time: float, valve_cmd_now, measured: dict) -> np.ndarray:
         """The valve commands for the next period, (N,) in {−1, 0, +1}."""
@@ -114,9 +120,10 @@ class Controller:
         moving = self.status == "moving"
         if not moving.any():
             return np.zeros(self.n, dtype=np.int8)
-        fault = self._faults(measured)
-        faulted = moving & (fault != "")
-        self.status[faulted], self.fault[faulted] = "fault", fault[faulted]
+        wrong, words = self._faults(measured)
+        faulted = moving & wrong
+        if faulted.any():
+            self.status[faulted], self.fault[faulted] = "fault", words[faulted]
         late = moving & ~faulted & (time - self.t0 > self.max_on_time)
         self.status[late] = "fault"
         self.fault[late] = f"the move exceeded its maximum on-time {self.max_on_time:g} s"

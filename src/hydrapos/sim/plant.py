@@ -168,8 +168,11 @@ class Plant:
         cmd = np.broadcast_to(np.asarray(command), (self.n,)).astype(np.int8)
         if np.any(np.abs(cmd) > 1):
             raise SimulationError("valve command must be -1, 0 or +1")
-        fext = np.array([self._force(i, f) for i, f in enumerate(np.broadcast_to(
-            np.array(external_force, dtype=object), (self.n,)))], dtype=float)
+        given = np.asarray(external_force, dtype=object if external_force is None else None)
+        if given.dtype.kind in "fiu":  # a force for all or for each
+            fext = np.array(np.broadcast_to(given, (self.n,)), dtype=float)
+        else:  # None: each circuit's own load (for all, or for some)
+            fext = np.array([self._force(i, f) for i, f in enumerate(np.broadcast_to(given, (self.n,)))], dtype=float)
         dt = self.settings.sample_dt
         out, _ = self._kernel(cmd[:, None], np.full((self.n, 1), dt), np.zeros((self.n, 1), np.int8),
                               fext[:, None], np.ones(self.n, np.int64), 1)

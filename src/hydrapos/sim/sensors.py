@@ -94,16 +94,14 @@ def measure(true: dict[str, np.ndarray], settings: SensorSettings, rng: np.rando
     sample at a time); else it is taken along the last axis.
     """
     out: dict[str, np.ndarray] = {}
-    shape = np.shape(true["x"])
-    noise = settings.noise
-
-    def gauss(sigma):
-        return rng.normal(0.0, sigma, shape) if noise else 0.0
-
-    for channel, key in PRESSURE_CHANNELS.items():
-        out[channel] = np.clip(true[key] + gauss(settings.pressure_sigma), 0.0, settings.pressure_range)
+    n_p = len(PRESSURE_CHANNELS)
+    # every channel's standard normal noise in one draw, in the channels' order (the same numbers
+    # as a draw per channel: Generator.normal(0, s) is s times the next standard normals)
+    z = rng.standard_normal((n_p + 2,) + np.shape(true["x"])) if settings.noise else np.zeros(n_p + 2)
+    for k, (channel, key) in enumerate(PRESSURE_CHANNELS.items()):
+        out[channel] = np.clip(true[key] + settings.pressure_sigma * z[k], 0.0, settings.pressure_range)
     if flow_mean is None:
         flow_mean = moving_average(true["q_return_valve"], max(1, int(round(settings.flow_response_time * sample_rate))))
-    out["flow"] = flow_mean + gauss(settings.flow_sigma)
-    out["x"] = true["x"] + gauss(settings.displacement_sigma)
+    out["flow"] = flow_mean + settings.flow_sigma * z[n_p]
+    out["x"] = true["x"] + settings.displacement_sigma * z[n_p + 1]
     return out

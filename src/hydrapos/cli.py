@@ -152,7 +152,7 @@ def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: f
 
 @cli.command()
 @click.option("--full", is_flag=True, help="The full control grid (DN10 and DN20, valves 30-150 ms, loads 0-30 kN, "
-              "two seeds: about an hour on 2 cores) instead of the quick one.")
+              "two seeds: about 5 minutes a strategy on 2 cores) instead of the quick one.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("hydrapos-report"),
               show_default=True, help="Folder for the report (index.html), its data and figures.")
 def demo(full, out_dir):
@@ -468,7 +468,7 @@ def _known_strategies(ctx, param, value):
 @click.option("--sequence", is_flag=True,
               help="Instead of the grid: a chain of six moves from the retracted stop at six pressures under 0 and "
                    "20 kN, on one controller in sequence (as a face runs them) and as single moves "
-                   "(sequence.csv, sequence.json, sequence.png; both presets about 13 minutes on 2 cores).")
+                   "(sequence.csv, sequence.json, sequence.png; both presets about 18 minutes on 2 cores).")
 @click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
                    "supply's level there), in the grid and with --sequence (default 1).")

@@ -59,12 +59,13 @@ def _second_core():
     this core), and the calibration waits for that and then loads them from numba's cache
     (waiting, the two processes never compile one function at the same moment: numba numbers a
     function's cache files from the index it read, and two processes adding different signatures
-    at once could pair an entry with the other's code). On a first run (an empty cache) `hydrapos
-    demo` took 141 s by its own timing from a clean clone against 197 s without it (2026-12-22);
-    with a warm cache it only loads them, in seconds. Then it calibrates the second circuit while
-    this process calibrates the first, and the quick grid's controllers (``compare.calibrate_for``)
+    at once could pair an entry with the other's code). On a first run (an empty cache) release
+    18's demo took 141 s by its own timing from a clean clone against 197 s without it; with a
+    warm cache it only loads them, in seconds. Then it calibrates the second circuit while this
+    process calibrates the first, and the quick grid's controllers (``compare.calibrate_for``)
     while this one measures the estimation's accuracy: the same computations as on one core, so
-    the same figures."""
+    the same figures (to the byte), in 87 s against 131 with numba's cache warm and 124 against
+    158 from an empty one (one run each, 2026-12-22)."""
     return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
 
 

@@ -12,6 +12,8 @@ Prints:
   a 15.6 µs step): the largest position difference during the extension and the
   difference in its full-stroke time; and the kernel with 2, 4, 8 sub-steps, to compare
   the two at equal accuracy;
+- the wall time of one step of the step API for 24 circuits (a closed loop's plant: the kernel's
+  one sample and the sensors' readings);
 - the wall time of N independent circuits × 20 s (default 1500; different supply
   pressures and loads), on one core.
 
@@ -145,6 +147,24 @@ def batch(n: int, chunk: int = 50) -> float:
     return time.perf_counter() - t0
 
 
+def step_api(n: int = 24, seconds: float = 2.0, repeats: int = 3) -> float:
+    """Median wall time [s] of one ``Plant.step`` of ``n`` circuits (a closed loop's plant: the
+    quick control grid's 24), over ``seconds`` of 0.5 s at rest then extending, at 5-31.5 MPa:
+    the kernel's one sample and the sensors' readings, as ``control.run_moves`` calls it."""
+    base = load_preset("paper-dn20")
+    supply = np.linspace(5e6, 31.5e6, n)
+    walls = []
+    for _ in range(repeats + 1):  # the first compiles
+        plant = Plant(base, n=n, supply_pressure=supply, seed=1)
+        forces = np.zeros(n)
+        steps = int(round(seconds / plant.settings.sample_dt))
+        t0 = time.perf_counter()
+        for k in range(steps):
+            plant.step(np.int8(k * plant.settings.sample_dt >= 0.5), forces)
+        walls.append((time.perf_counter() - t0) / steps)
+    return statistics.median(walls[1:])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
@@ -197,6 +217,9 @@ def main(argv=None):
         err_ivp = dt_ivp = float("nan")
         print(f"solve_ivp BDF failed after {ivp_wall:.1f} s: {sol.message}")
 
+    step_wall = step_api()
+    print(f"the step API (a closed loop's plant), 24 circuits: {step_wall * 1e6:.0f} us per step, median of 3")
+
     batch_wall = batch(args.batch)
     print(f"{args.batch} circuits x 20 s on one core: {batch_wall:.1f} s "
           f"({batch_wall / args.batch * 1e3:.0f} ms per circuit)")
@@ -208,6 +231,7 @@ def main(argv=None):
         "cycle_error": {"max_dx_mm": err_kernel * 1e3, "extension_time_ms": dt_kernel * 1e3},
         "substeps": {str(k): {"wall_s": w, "max_dx_mm": e * 1e3} for k, (w, e) in fine.items()},
         "solve_ivp_error": {"max_dx_mm": err_ivp * 1e3, "extension_time_ms": dt_ivp * 1e3},
+        "step_api_24_circuits_us": step_wall * 1e6,
         "batch_1500_wall_s" if args.batch == 1500 else f"batch_{args.batch}_wall_s": batch_wall,
     }
     if args.json:

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import time
@@ -53,6 +54,7 @@ def _compile_estimator():
     kernel.release_at(np.zeros((1, kernel.N_PARAM)), np.zeros((1, kernel.N_STATE)), np.ones(1), np.ones(1))
 
 
+@contextlib.contextmanager
 def _second_core():
     """A second process for the demo's work that does not wait on this one's. First it compiles
     the estimator's loops while this one simulates the bench sweep (whose simulator compiles on
@@ -65,8 +67,16 @@ def _second_core():
     process calibrates the first, and the quick grid's controllers (``compare.calibrate_for``)
     while this one measures the estimation's accuracy: the same computations as on one core, so
     the same figures (to the byte), in 87 s against 131 with numba's cache warm and 124 against
-    158 from an empty one (one run each, 2026-12-22)."""
-    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    158 from an empty one (one run each, 2026-12-22). On an error here its queued work is
+    dropped (what it is running finishes first)."""
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown()
 
 
 def _calibrate_circuit(circuit, logs, field):

@@ -152,7 +152,7 @@ def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: f
 
 @cli.command()
 @click.option("--full", is_flag=True, help="The full control grid (DN10 and DN20, valves 30-150 ms, loads 0-30 kN, "
-              "two seeds: about 5 minutes a strategy on 2 cores) instead of the quick one.")
+              "two seeds: 5.5 minutes for the load observer's strategy on 2 cores) instead of the quick one.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("hydrapos-report"),
               show_default=True, help="Folder for the report (index.html), its data and figures.")
 def demo(full, out_dir):

@@ -68,18 +68,12 @@ PRESSURE_CHANNELS = {
 }
 
 
-def moving_average(signal: np.ndarray, window: int, history: np.ndarray | None = None) -> np.ndarray:
-    """Mean over the last ``window`` samples along the last axis (fewer at the start, or
-    continuing from ``history``: the samples before, oldest first)."""
-    signal = np.asarray(signal, dtype=float)
-    if history is not None:
-        full = np.concatenate([history, signal], axis=-1)
-        start = history.shape[-1]
-    else:
-        full, start = signal, 0
+def moving_average(signal: np.ndarray, window: int) -> np.ndarray:
+    """Mean over the last ``window`` samples along the last axis (fewer at the start)."""
+    full = np.asarray(signal, dtype=float)
     c = np.cumsum(full, axis=-1)
     c = np.concatenate([np.zeros(full.shape[:-1] + (1,)), c], axis=-1)
-    idx = np.arange(start, full.shape[-1])
+    idx = np.arange(full.shape[-1])
     lo = np.maximum(idx + 1 - window, 0)
     return (c[..., idx + 1] - c[..., lo]) / (idx + 1 - lo)
 

@@ -173,6 +173,53 @@ def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtyp
         np.testing.assert_array_equal(a[key], b[key].T)
 
 
+def test_a_log_in_blocks_into_reused_outputs_gives_the_whole_log_s_estimate():
+    """``out``: a log taken block by block into the same arrays (as ``outputs`` makes them)
+    gives, block for block, what one call over the whole log gives (the state carries over;
+    the arrays are only written), for (M, N), (M,) and (N, M) readings."""
+    rng = np.random.default_rng(5)
+    m, n, block = 3000, 3, 1000
+    t = np.arange(1, m + 1) * 5e-4
+    cmd = np.where((np.arange(m) > 400) & (np.arange(m) < 2200), 1.0, 0.0)[:, None] * np.ones((1, n))
+    p_in = 20e6 - 2e6 * cmd + 1e5 * rng.standard_normal((m, n))
+    p_out = 0.5e6 * cmd + 1e5 * rng.standard_normal((m, n))
+
+    def make(k=n):
+        return StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=k)
+
+    for readings, k, run in (((cmd, p_in, p_out), n, "update"), ((cmd[:, 0], p_in[:, 0], p_out[:, 0]), 1, "update"),
+                             ((cmd.T, p_in.T, p_out.T), n, "update_by_cylinder")):
+        whole = getattr(make(k), run)(t, *readings)
+        est = make(k)
+        by_time = run == "update"
+        out = est.outputs(block, single=readings[0].ndim == 1) if by_time else {
+            key: np.empty((n, block), v.dtype) for key, v in whole.items()}
+        for b in range(0, m, block):
+            part = (a[b:b + block] if by_time else a[:, b:b + block] for a in readings)
+            assert getattr(est, run)(t[b:b + block], *part, out=out) is out
+            for key, v in whole.items():
+                np.testing.assert_array_equal(out[key], v[b:b + block] if by_time else v[:, b:b + block])
+
+
+def test_wrong_outputs_are_a_clear_error_and_change_nothing():
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, n=2)
+    t = np.arange(1, 11) * 5e-4
+    readings = (np.ones((10, 2)), np.full((10, 2), 20e6), np.zeros((10, 2)))
+    good = est.outputs(10)
+    before = est.state.copy()
+    cases = [({k: v for k, v in good.items() if k != "load"}, r"out: expected a dict with the keys x, sigma"),
+             ({**good, "flags": np.empty((10, 2))}, r"out\['flags'\]: expected a writable uint8 array of shape \(10, 2\)"),
+             ({**good, "x": np.empty((11, 2))}, r"out\['x'\]: expected a writable float64 array of shape \(10, 2\)"),
+             ({**good, "x": np.empty((10, 2))}, r"out\['x'\]: .* laid out as outputs\(\) makes it"),  # C-ordered
+             ({**good, "sigma": good["x"]}, r"out\['sigma'\]: shares its memory with another output")]
+    for out, message in cases:
+        with pytest.raises(HydraposError, match=message):
+            est.update(t, *readings, out=out)
+    np.testing.assert_array_equal(est.state, before)
+    with pytest.raises(HydraposError, match=r"\(M,\) outputs are for one cylinder; this estimator has 2"):
+        est.outputs(10, single=True)
+
+
 def test_clamped_to_the_stroke():
     est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.85)
     t = np.arange(1, 4001) * 0.0005

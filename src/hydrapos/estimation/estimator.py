@@ -206,6 +206,28 @@ SETTING_COLUMNS = {
 }
 
 
+#: the estimate's outputs and their types
+OUTPUTS = {"x": np.float64, "sigma": np.float64, "flow": np.float64, "load": np.float64, "flags": np.uint8}
+
+
+def _rows(out, shape, loop_shape, to_loop):
+    """The arrays of ``out`` (a dict of :data:`OUTPUTS`, each of ``shape``) as the loop writes
+    them, (N, M) C-ordered through ``to_loop``; anything else is a clear error."""
+    if not isinstance(out, dict) or set(out) != set(OUTPUTS):
+        raise HydraposError(f"out: expected a dict with the keys {', '.join(OUTPUTS)} (as outputs() makes it)")
+    rows = []
+    for name, dtype in OUTPUTS.items():
+        a = out[name]
+        row = to_loop(a) if isinstance(a, np.ndarray) and a.dtype == dtype and a.shape == shape else None
+        if row is None or row.shape != loop_shape or not row.flags.c_contiguous or not row.flags.writeable:
+            raise HydraposError(f"out[{name!r}]: expected a writable {np.dtype(dtype).name} array of shape {shape} "
+                                f"laid out as outputs() makes it")
+        if any(np.may_share_memory(row, other) for other in rows):
+            raise HydraposError(f"out[{name!r}]: shares its memory with another output")
+        rows.append(row)
+    return rows
+
+
 def _time_major(a, m, n, name) -> np.ndarray:
     """Readings (M, N), or (M,) for one cylinder, as a C-ordered 2-D float array (M, N): not
     copied when it is one already (the loop is compiled for that layout, and for its own)."""
@@ -301,47 +323,58 @@ class StrokeEstimator:
                                supply_drop_error=drop_err, supply_g_extend=sup.g_extend, supply_g_retract=sup.g_retract)
         return cls(ext, ret, stroke, settings=settings, **kw)
 
-    def update(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
+    def update(self, time, valve_cmd, p_in, p_out, out=None) -> dict[str, np.ndarray]:
         """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N): one
         row per sample with every cylinder's reading, as a stream comes.
 
         Returns ``x`` [m] (after a valve-off its run-on slows as a piston does: ``run_on_hold``),
         ``sigma`` [m], ``flow`` [m³/s], ``load`` [N] (the observer's estimate, + pushes the rod in)
-        and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``.
+        and ``flags`` (bits of :data:`FLAGS`), each shaped like ``p_in``: new arrays, or written
+        into ``out``, the arrays :meth:`outputs` makes for M samples (a stream, or a log taken
+        block by block, reuses them: no fresh memory for the system to map and clear per chunk).
         Non-increasing time is an error naming the sample.
         """
         time = np.ascontiguousarray(time, dtype=float)
         m, n = len(time), self.n
         readings = [_time_major(valve_cmd, m, n, "valve_cmd"), _time_major(p_in, m, n, "p_in"),
                     _time_major(p_out, m, n, "p_out")]
-        out = self._outputs((n, m))
+        one = np.ndim(p_in) == 1
+        if out is None:
+            rows = [np.empty((n, m), dtype) for dtype in OUTPUTS.values()]
+            out = dict(zip(OUTPUTS, (r[0] if one else r.T for r in rows)))
+        else:
+            rows = _rows(out, (m,) if one else (m, n), (n, m), (lambda a: a[None, :]) if one else (lambda a: a.T))
         if m > EK.TIME_CHUNK:
             self._check_time(time)  # whole, before the first stretch changes the state
         for k in range(0, m, EK.TIME_CHUNK):
             # the loop reads each stretch of the time-major readings in place, through its transpose
-            self._run(time[k:k + EK.TIME_CHUNK], *(a[k:k + EK.TIME_CHUNK].T for a in readings), out, k)
-        # the loop's (N, M) outputs as the readings came, (M,) or (M, N)
-        return {key: v[0] for key, v in out.items()} if np.ndim(p_in) == 1 else {key: v.T for key, v in out.items()}
+            self._run(time[k:k + EK.TIME_CHUNK], *(a[k:k + EK.TIME_CHUNK].T for a in readings), rows, k)
+        return out
 
-    def update_by_cylinder(self, time, valve_cmd, p_in, p_out) -> dict[str, np.ndarray]:
+    def update_by_cylinder(self, time, valve_cmd, p_in, p_out, out=None) -> dict[str, np.ndarray]:
         """As :meth:`update`, for arrays (N, M): one row per cylinder, as a face's log grouped by
         cylinder comes. The kernel's own layout, so nothing is rearranged: the fast way through
-        whole logs. Returns (N, M) arrays."""
+        whole logs. Returns (N, M) arrays (or writes them into ``out``: C-ordered, float64, the
+        flags uint8)."""
         time = np.ascontiguousarray(time, dtype=float)
         arrays = [np.ascontiguousarray(a, dtype=float) for a in (valve_cmd, p_in, p_out)]
         for name, a in zip(("valve_cmd", "p_in", "p_out"), arrays):
             if a.shape != (self.n, len(time)):
                 raise HydraposError(f"{name}: expected shape ({self.n}, {len(time)}) (cylinders, samples), got "
                                     f"{a.shape}")
-        out = self._outputs(arrays[0].shape)
-        self._run(time, *arrays, out)
+        if out is None:
+            out = {name: np.empty(arrays[0].shape, dtype) for name, dtype in OUTPUTS.items()}
+        self._run(time, *arrays, _rows(out, arrays[0].shape, arrays[0].shape, lambda a: a))
         return out
 
-    @staticmethod
-    def _outputs(shape) -> dict[str, np.ndarray]:
-        out = {name: np.empty(shape) for name in ("x", "sigma", "flow", "load")}
-        out["flags"] = np.empty(shape, dtype=np.uint8)
-        return out
+    def outputs(self, m: int, single: bool = False) -> dict[str, np.ndarray]:
+        """Empty arrays for :meth:`update`'s results over ``m`` samples, to pass as its ``out``:
+        (M, N), or (M,) with ``single`` (one cylinder's readings given as (M,)); each is the
+        transpose of a C-ordered (N, M) array, the loop's layout."""
+        if single and self.n != 1:
+            raise HydraposError(f"(M,) outputs are for one cylinder; this estimator has {self.n}")
+        return {name: (r[0] if single else r.T) for name, r in
+                ((name, np.empty((self.n, m), dtype)) for name, dtype in OUTPUTS.items())}
 
     def _time_error(self, time, bad):
         prev = time[bad - 1] if bad > 0 else self.state[0, EK.T_LAST]
@@ -354,10 +387,10 @@ class StrokeEstimator:
         if len(bad):
             raise self._time_error(time, bad[0])
 
-    def _run(self, time, cmd, pin, pout, out, at=0):
-        """The loop over one stretch of samples (N, c), into ``out``'s arrays (N, M) from column ``at``."""
-        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, out["x"], out["sigma"], out["flow"], out["load"],
-                     out["flags"], at)
+    def _run(self, time, cmd, pin, pout, rows, at=0):
+        """The loop over one stretch of samples (N, c), into the (N, M) arrays ``rows`` (in the
+        order of :data:`OUTPUTS`) from column ``at``."""
+        bad = EK.run(time, cmd, pin, pout, self.prm, self.state, *rows, at)
         if bad >= 0:
             raise self._time_error(time, bad)
         self.samples_seen += len(time)

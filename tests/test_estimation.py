@@ -284,6 +284,44 @@ def test_estimate_and_calibrate_delays_commands(dn20, calibration, tmp_path, cap
     assert code != 0 and err.count("\n") == 1 and "needs a displacement sensor" in err
 
 
+def test_estimate_every_cylinder_of_a_face_log(dn20, calibration, tmp_path, capsys):
+    """A face's log holds several cylinders (a ``cylinder`` column), its logger's rows
+    interleaved: ``estimate`` without ``--cylinder`` estimates every one (the two on one time
+    axis through one estimator, the third on its own), writes the log's rows in the log's order,
+    and gives each cylinder what it gets alone (``--cylinder``), which follows its own true
+    stroke (the bound of test_stroke_follows_the_true_stroke_and_stops_re_zero_it at 27 MPa)."""
+    import pandas as pd
+
+    from hydrapos.cli import main
+
+    calibration.save(tmp_path / "cal.toml")
+    runs = {"A": Plant(dn20, supply_pressure=12e6, seed=41).run(SCHEDULE)[0],
+            "B": Plant(dn20, supply_pressure=25e6, seed=42).run(SCHEDULE)[0],
+            "C": Plant(dn20, supply_pressure=18e6, seed=43).run(SCHEDULE[:5])[0]}
+    face = pd.concat([r.to_dataframe().assign(cylinder=name) for name, r in runs.items()])
+    face = face.sort_values("time_s", kind="stable").reset_index(drop=True)  # A, B, C, A, B, C, ... as a logger writes
+    face.to_parquet(tmp_path / "face.parquet", index=False)
+    code = main(["estimate", str(tmp_path / "face.parquet"), "--calibration", str(tmp_path / "cal.toml"),
+                 "-o", str(tmp_path / "est.parquet"), "--plot", str(tmp_path / "face.png")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert out.splitlines()[0].endswith(f"3 cylinders, {len(face)} samples -> {tmp_path / 'est.parquet'}")
+    assert [line.split(":")[0].strip() for line in out.splitlines()[1::2]] == ["A", "B", "C"]
+    est = pd.read_parquet(tmp_path / "est.parquet")
+    assert list(est["cylinder"]) == list(face["cylinder"])
+    np.testing.assert_array_equal(est["time_s"], face["time_s"])
+    assert (tmp_path / "face.png").stat().st_size > 10_000
+    for name, r in runs.items():
+        code = main(["estimate", str(tmp_path / "face.parquet"), "--calibration", str(tmp_path / "cal.toml"),
+                     "--cylinder", name, "-o", str(tmp_path / f"{name}.parquet")])
+        assert code == 0, capsys.readouterr().err
+        alone, mine = pd.read_parquet(tmp_path / f"{name}.parquet"), est[est["cylinder"] == name]
+        for column in ("x_est_mm", "sigma_mm", "flow_est_lpm", "flags"):
+            np.testing.assert_array_equal(mine[column], alone[column])
+        assert np.abs(mine["x_est_mm"].to_numpy() - r.true["x"] * 1e3).max() < 24.0, name
+    capsys.readouterr()
+
+
 def test_delays_from_logs_at_two_pressures_drift_with_pressure(dn20, calibration, tmp_path):
     from hydrapos.calibration.delays import identify_delays
     from hydrapos.calibration.model import Calibration

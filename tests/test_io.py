@@ -98,3 +98,36 @@ def test_bad_file_from_the_command_line_is_one_line(tmp_path, capsys):
     code = main(["calibrate", "points", str(path)])
     _, err = capsys.readouterr()
     assert code != 0 and err.count("\n") == 1 and "row 2, column flow_lpm" in err
+
+
+FACE = ("time_s,cylinder,valve_cmd,p_in_mpa,p_out_mpa\n0.0000,A,0,20,0.1\n0.0000,B,0,21,0.1\n0.0005,A,1,19.5,0.2\n"
+        "0.0005,B,0,21,0.1\n0.0010,A,1,19.4,0.2\n0.0010,B,-1,20,0.3\n")
+
+
+def test_a_face_log_reads_every_cylinder_with_its_rows(tmp_path):
+    from hydrapos.io import read_logs
+
+    a, b = read_logs(write(tmp_path, FACE))
+    assert (a.cylinder, b.cylinder) == ("A", "B")
+    assert list(a.rows) == [0, 2, 4] and list(b.rows) == [1, 3, 5]  # the file's data rows, from 0
+    np.testing.assert_allclose(b.channels["p_in"], [21e6, 21e6, 20e6])
+    assert list(b.valve_cmd) == [0, 0, -1]
+    assert [lg.cylinder for lg in read_logs(write(tmp_path, LOG, "one.csv"))] == [None]
+    np.testing.assert_allclose(read_log(write(tmp_path, FACE), cylinder="B").channels["p_out"], [0.1e6, 0.1e6, 0.3e6])
+
+
+@pytest.mark.parametrize("text, cylinder, message", [
+    (FACE, None, "holds cylinders A, B; choose one"),
+    (FACE, "C", "no cylinder 'C' (has: A, B)"),
+    (LOG, "A", "no cylinder 'A' (no cylinder column: the file is one cylinder's log)"),
+    # the file's row, not the row's place among its cylinder's (row 6 is B's third)
+    (FACE.replace("0.0010,B,-1,20,", "0.0010,B,-1,twenty,"), "B", "row 7, column p_in_mpa: 'twenty' is not a number"),
+    (FACE.replace("0.0010,B", ",B"), "B", "row 7, column time_s: a value is required"),
+    (FACE.replace("0.0010,B", "0.0005,B"), "B", "row 7, column time_s: 0.0005 repeats the previous 0.0005 "
+                                                "(cylinder B)"),
+])
+def test_bad_face_logs_name_the_file_s_row(tmp_path, text, cylinder, message):
+    path = write(tmp_path, text)
+    with pytest.raises(DataError) as err:
+        read_log(path, cylinder=cylinder)
+    assert str(err.value).startswith(f"{path}: ") and message in str(err.value), str(err.value)

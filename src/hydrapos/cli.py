@@ -378,50 +378,118 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
               help="Estimate to write: .parquet or .csv.")
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
 @circuit_options
-@click.option("--cylinder", help="Which cylinder, when the log holds several.")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Draw estimate against sensor (PNG).")
+@click.option("--cylinder", help="Only this cylinder, when the log holds several (default: every one).")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Draw estimate against sensor (PNG); "
+              "for several cylinders, every cylinder's estimated stroke over time.")
 @click.option("--observe-load", is_flag=True, help="Estimate an unknown load as the moves go (needs the calibration's "
               "supply relation, from `calibrate logs`).")
 def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, observe_load):
     """Estimate the stroke of a LOG (shared/DATA.md section 1) from its inlet and return
-    pressure: stroke, flow, uncertainty, estimated load and fault flags per sample."""
+    pressure: stroke, flow, uncertainty, estimated load and fault flags per sample.
+
+    A log of several cylinders (a `cylinder` column) is estimated for every cylinder, the
+    cylinders sampled on one time axis together (one estimator for the face), and written
+    row for row in the log's order with its `cylinder` column."""
     import pandas as pd
 
     from hydrapos.calibration.model import Calibration
     from hydrapos.estimation import FLAGS, EstimatorSettings, StrokeEstimator
-    from hydrapos.io import read_log
+    from hydrapos.io import read_log, read_logs
 
     if output.suffix not in (".parquet", ".csv"):
         raise click.BadParameter(f"{output}: the estimate must end in .parquet or .csv", param_hint="-o")
-    data = read_log(log, cylinder=cylinder)
+    logs = [read_log(log, cylinder=cylinder)] if cylinder is not None else read_logs(log)
     circuit = pick_circuit(preset, params_file)
     cal = Calibration.load(cal_file)
     if observe_load and cal.supply is None:
         raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "
                                "calibration has not got; calibrate from logs (`hydrapos calibrate logs`)")
-    est = StrokeEstimator.from_calibration(cal, circuit.cylinder.stroke, pipe=pipe,
-                                           settings=EstimatorSettings(observe_load=observe_load))
-    o = est.update(data.time, data.valve_cmd, data.channels["p_in"], data.channels["p_out"])
-    df = pd.DataFrame({"time_s": data.time, "valve_cmd": data.valve_cmd, "x_est_mm": o["x"] * 1e3,
-                       "sigma_mm": o["sigma"] * 1e3, "flow_est_lpm": o["flow"] * 60000,
-                       "load_est_kn": o["load"] / 1e3, "flags": o["flags"]})
-    for name, bit in FLAGS.items():
-        df[f"flag_{name}"] = (o["flags"] & bit) > 0
-    if "x" in data.channels:
-        df["x_sensor_mm"] = data.channels["x"] * 1e3
+    settings = EstimatorSettings(observe_load=observe_load)
+    estimates = _estimate_logs(logs, lambda n: StrokeEstimator.from_calibration(
+        cal, circuit.cylinder.stroke, pipe=pipe, n=n, settings=settings))
+    frames = []
+    for lg, o in zip(logs, estimates):
+        df = pd.DataFrame({"time_s": lg.time, "valve_cmd": lg.valve_cmd, "x_est_mm": o["x"] * 1e3,
+                           "sigma_mm": o["sigma"] * 1e3, "flow_est_lpm": o["flow"] * 60000,
+                           "load_est_kn": o["load"] / 1e3, "flags": o["flags"]}, index=lg.rows)
+        for name, bit in FLAGS.items():
+            df[f"flag_{name}"] = (o["flags"] & bit) > 0
+        if "x" in lg.channels:
+            df["x_sensor_mm"] = lg.channels["x"] * 1e3
+        if lg.cylinder is not None:
+            df.insert(0, "cylinder", lg.cylinder)
+        frames.append(df)
+    # row for row in the log's order (a face's logger interleaves its cylinders)
+    table = pd.concat(frames).sort_index(kind="stable").reset_index(drop=True) if len(frames) > 1 else frames[0]
     if output.suffix == ".parquet":
-        df.to_parquet(output, index=False)
+        table.to_parquet(output, index=False)
     else:
-        df.to_csv(output, index=False, float_format="%.6g")
-    bad = int(df["flag_bad_sample"].sum())
-    click.echo(f"{log}: {len(df)} samples -> {output}; final stroke {o['x'][-1] * 1e3:.1f} +/- {o['sigma'][-1] * 1e3:.1f} mm, "
-               f"{int(df['flag_stop_detected'].sum())} stops detected, {bad} bad samples")
-    if "x" in data.channels:
-        err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
-        click.echo(f"  against the displacement sensor: max {np.nanmax(err):.1f} mm, "
-                   f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
+        table.to_csv(output, index=False, float_format="%.6g")
+    if len(logs) > 1:
+        click.echo(f"{log}: {len(logs)} cylinders, {len(table)} samples -> {output}")
+    for lg, df in zip(logs, frames):
+        lead = f"  {lg.cylinder}: {len(df)} samples" if len(logs) > 1 else f"{log}: {len(df)} samples -> {output}"
+        click.echo(f"{lead}; final stroke {df['x_est_mm'].iloc[-1]:.1f} +/- {df['sigma_mm'].iloc[-1]:.1f} mm, "
+                   f"{int(df['flag_stop_detected'].sum())} stops detected, {int(df['flag_bad_sample'].sum())} bad samples")
+        if "x_sensor_mm" in df:
+            err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
+            click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "
+                       f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
     if plot:
-        _plot_estimate(df, plot, str(log))
+        if len(frames) > 1:
+            _plot_face(logs, frames, plot, str(log))
+        else:
+            _plot_estimate(frames[0].reset_index(drop=True), plot, str(log))
+
+
+def _estimate_logs(logs, make) -> list[dict[str, np.ndarray]]:
+    """Each log's estimate (:meth:`StrokeEstimator.update`'s arrays). Logs on one time axis (a
+    face's logger samples every cylinder at once) run together through one estimator of N
+    cylinders, ``make(N)``; a log on a time axis of its own, alone."""
+    groups: list[list[int]] = []
+    for i, lg in enumerate(logs):
+        group = next((g for g in groups if np.array_equal(logs[g[0]].time, lg.time)), None)
+        if group is None:
+            groups.append([i])
+        else:
+            group.append(i)
+    estimates: list = [None] * len(logs)
+    for group in groups:
+        def stack(get):
+            return np.column_stack([get(logs[i]) for i in group])
+
+        o = make(len(group)).update(logs[group[0]].time, stack(lambda lg: lg.valve_cmd),
+                                    stack(lambda lg: lg.channels["p_in"]), stack(lambda lg: lg.channels["p_out"]))
+        for col, i in enumerate(group):
+            estimates[i] = {key: v[:, col] for key, v in o.items()}
+    return estimates
+
+
+def _plot_face(logs, frames, path, title):
+    """Several cylinders' estimated strokes: an image of stroke against time and cylinder where
+    they share one time axis, else one line per cylinder."""
+    from hydrapos.report.figures import pyplot, save
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(10, 1.5 + 0.25 * min(len(logs), 40)))
+    names = [lg.cylinder for lg in logs]
+    if all(np.array_equal(lg.time, logs[0].time) for lg in logs):
+        t = logs[0].time
+        image = ax.imshow(np.vstack([df["x_est_mm"].to_numpy() for df in frames]), aspect="auto", interpolation="nearest",
+                          extent=(t[0], t[-1], len(logs) - 0.5, -0.5), cmap="viridis")
+        fig.colorbar(image, ax=ax, label="estimated stroke [mm]")
+        step = max(1, len(logs) // 40)
+        ax.set_yticks(range(0, len(logs), step), names[::step], fontsize=7)
+        ax.set_ylabel("cylinder")
+    else:
+        for lg, df in zip(logs, frames):
+            ax.plot(lg.time, df["x_est_mm"], lw=0.8, label=lg.cylinder)
+        ax.set_ylabel("estimated stroke [mm]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=max(1, len(logs) // 10))
+    ax.set_xlabel("time [s]")
+    ax.set_title(title)
+    save(fig, path)
 
 
 def _plot_estimate(df, path, title):

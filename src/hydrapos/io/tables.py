@@ -53,7 +53,7 @@ def _frame(path: Path):
         raise DataError(f"{path}: no such file")
     if path.suffix.lower() == ".parquet":
         try:
-            return pd.read_parquet(path)
+            return pd.read_parquet(path).reset_index(drop=True)  # rows by position, as in a CSV
         except Exception as e:  # pyarrow raises several kinds for a bad file
             raise DataError(f"{path}: not a readable Parquet file ({type(e).__name__}: {e})") from None
     try:
@@ -65,7 +65,8 @@ def _frame(path: Path):
 
 
 def _numeric(path: Path, df, column: str, *, allow_missing: bool) -> np.ndarray:
-    """A column as floats; text is an error naming its row; empty cells become NaN."""
+    """A column as floats; text is an error naming its row (the file's: ``df``'s index is the
+    row's position in the file, kept when rows of one cylinder are taken); empty cells become NaN."""
     import pandas as pd
 
     raw = df[column]
@@ -78,11 +79,11 @@ def _numeric(path: Path, df, column: str, *, allow_missing: bool) -> np.ndarray:
         bad = np.flatnonzero(np.isnan(values) & ~empty.to_numpy())
         if bad.size:
             i = bad[0]
-            raise DataError(f"{path}: row {i + 2}, column {column}: {raw.iloc[i]!r} is not a number")
+            raise DataError(f"{path}: row {df.index[i] + 2}, column {column}: {raw.iloc[i]!r} is not a number")
     if not allow_missing:
         missing = np.flatnonzero(~np.isfinite(values))
         if missing.size:
-            raise DataError(f"{path}: row {missing[0] + 2}, column {column}: a value is required here")
+            raise DataError(f"{path}: row {df.index[missing[0]] + 2}, column {column}: a value is required here")
     return values
 
 
@@ -106,7 +107,9 @@ def _warn_extra(path: Path, columns, known) -> list[str]:
 class Log:
     """A bench or field log (DATA.md §1) in SI: ``time`` [s], ``valve_cmd`` (−1/0/+1) and
     ``channels`` (``p_in``, ``p_out``, and whichever of ``p_c1``, ``p_c2``, ``p_rod``,
-    ``p_rodless``, ``flow``, ``x`` the file has), all of one length, in file order."""
+    ``p_rodless``, ``flow``, ``x`` the file has), all of one length, in file order; from a
+    file of several cylinders, one of them (``cylinder``), and ``rows``, the file's data rows
+    (from 0) its samples came from, to write results back in the file's order."""
 
     path: Path
     time: np.ndarray
@@ -114,6 +117,8 @@ class Log:
     channels: dict[str, np.ndarray]
     truth: dict[str, np.ndarray] = field(default_factory=dict)
     metadata: dict[str, Any] = field(default_factory=dict)
+    cylinder: str | None = None
+    rows: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.time)
@@ -125,36 +130,70 @@ class Log:
 
 def read_log(path: str | Path, cylinder: str | None = None) -> Log:
     """Read and validate a log (CSV or Parquet). ``true_*`` columns (a simulator's truth)
-    are kept apart in ``truth``; with a ``cylinder`` column, ``cylinder`` picks one."""
-    import json
-
+    are kept apart in ``truth``; with a ``cylinder`` column, ``cylinder`` picks one (a file
+    of several needs it: :func:`read_logs` reads them all)."""
     path = Path(path)
+    df, names = _log_frame(path)
+    if cylinder is None and len(names) > 1:
+        raise DataError(f"{path}: holds cylinders {', '.join(names)}; choose one")
+    if cylinder is not None and cylinder not in names:
+        raise DataError(f"{path}: no cylinder {cylinder!r} " + (f"(has: {', '.join(names)})" if names else
+                                                                 "(no cylinder column: the file is one cylinder's log)"))
+    return _log(path, df, cylinder if cylinder is not None else (names[0] if names else None), _metadata(path))
+
+
+def read_logs(path: str | Path) -> list[Log]:
+    """Every cylinder of a log file (DATA.md §1: one with a ``cylinder`` column holds several),
+    each validated as :func:`read_log` does, in the order they first appear; a file without
+    the column is one log."""
+    path = Path(path)
+    df, names = _log_frame(path)
+    meta = _metadata(path)
+    return [_log(path, df, name, meta) for name in names] if names else [_log(path, df, None, meta)]
+
+
+def _log_frame(path: Path):
+    """The file's frame with its required columns checked, and its cylinders' names (none
+    without a ``cylinder`` column); columns outside the schema are warned of once."""
     df = _frame(path)
     if len(df) == 0:
         raise DataError(f"{path}: the file has a header but no rows")
     missing = [c for c, (_, req) in LOG_SCHEMA.items() if req and c not in df.columns]
     if missing:
         raise DataError(f"{path}: missing required column {missing[0]!r} (required: time_s, valve_cmd, p_in_mpa, p_out_mpa)")
-    if "cylinder" in df.columns:
-        names = list(dict.fromkeys(df["cylinder"].astype(str)))
-        if cylinder is None and len(names) > 1:
-            raise DataError(f"{path}: holds cylinders {', '.join(names)}; choose one")
-        if cylinder is not None:
-            if cylinder not in names:
-                raise DataError(f"{path}: no cylinder {cylinder!r} (has: {', '.join(names)})")
-            df = df[df["cylinder"].astype(str) == cylinder]
-    known = set(LOG_SCHEMA) | {"cylinder"}
-    _warn_extra(path, [c for c in df.columns if not c.startswith("true_")], known)
-    rows = df.index.to_numpy()  # original positions, for messages after a cylinder filter
+    _warn_extra(path, [c for c in df.columns if not c.startswith("true_")], set(LOG_SCHEMA) | {"cylinder"})
+    names = list(dict.fromkeys(df["cylinder"].astype(str))) if "cylinder" in df.columns else []
+    return df, names
 
+
+def _metadata(path: Path) -> dict[str, Any]:
+    """Parquet key-value metadata, or the ``.json`` beside a CSV (DATA.md §1)."""
+    import json
+
+    if path.suffix.lower() == ".parquet":
+        from hydrapos.sim.result import read_metadata
+
+        return read_metadata(path)
+    if path.with_suffix(path.suffix + ".json").is_file():
+        return json.loads(path.with_suffix(path.suffix + ".json").read_text())
+    return {}
+
+
+def _log(path: Path, df, cylinder: str | None, meta: dict[str, Any]) -> Log:
+    """The rows of one cylinder (all rows for None) as a validated :class:`Log`; every error
+    names the file's row."""
+    if cylinder is not None:
+        df = df[df["cylinder"].astype(str) == cylinder]
+    rows = df.index.to_numpy()  # the file's data rows (from 0)
     time = _numeric(path, df, "time_s", allow_missing=False)
     steps = np.diff(time)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         i = bad[0] + 1
         what = "repeats" if steps[bad[0]] == 0 else "goes back from"
-        raise DataError(f"{path}: row {rows[i] + 2}, column time_s: {time[i]:g} {what} the previous {time[i - 1]:g}; "
-                        "time must strictly increase")
+        of = f" (cylinder {cylinder})" if cylinder is not None else ""
+        raise DataError(f"{path}: row {rows[i] + 2}, column time_s: {time[i]:g} {what} the previous {time[i - 1]:g}"
+                        f"{of}; time must strictly increase")
     cmd = _numeric(path, df, "valve_cmd", allow_missing=False)
     wrong = np.flatnonzero(~np.isin(cmd, (-1.0, 0.0, 1.0)))
     if wrong.size:
@@ -170,14 +209,7 @@ def read_log(path: str | Path, cylinder: str | None = None) -> Log:
         if col.startswith("true_"):
             name, unit = _split_unit(col[5:])
             truth[name] = to_si(_numeric(path, df, col, allow_missing=True), unit)
-    meta: dict[str, Any] = {}
-    if path.suffix.lower() == ".parquet":
-        from hydrapos.sim.result import read_metadata
-
-        meta = read_metadata(path)
-    elif path.with_suffix(path.suffix + ".json").is_file():
-        meta = json.loads(path.with_suffix(path.suffix + ".json").read_text())
-    return Log(path, time, cmd.astype(np.int8), channels, truth, meta)
+    return Log(path, time, cmd.astype(np.int8), channels, truth, meta, cylinder, rows)
 
 
 @dataclass

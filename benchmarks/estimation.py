@@ -5,7 +5,8 @@
 Prints:
 
 - speed, on a synthetic face (noise, no supply drop) and on a simulated one (windows of simulated
-  runs): batch samples per second on one core through ``update`` ((M, N) in), through
+  runs): batch samples per second on one core through ``update`` ((M, N) in; also in 1 s blocks
+  into one reused set of outputs, as a log written out block by block is taken), through
   ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
   10 ms chunks (with and without the load observer) and one sample per call (a closed loop's
@@ -127,9 +128,12 @@ def _memory_floor(cmd, p_in, p_out, x, sigma, flow, load, flags):
             flags[j, i] = 1
 
 
+BLOCK = 2000  # samples of a block when a log is taken block by block (1 s at 2 kHz)
+
+
 def speed(cal, circuit):
     """Per input: batch through ``update`` ((M, N) time-major in, read in place stretch by stretch;
-    fresh outputs included), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
+    fresh outputs included, and in blocks of ``BLOCK`` samples into one set of outputs), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
     memory) beside the memory floor of its traffic, and streaming through ``update`` in 10 ms
     chunks (with and without the load observer) and one sample per call (as a controller calls
@@ -163,6 +167,14 @@ def speed(cal, circuit):
         cmd, p_in, p_out = make()
         StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n).update(t[:10], cmd[:10], p_in[:10], p_out[:10])
         batch = median_rate(lambda est: est.update(t, cmd, p_in, p_out))
+        block = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n).outputs(BLOCK)
+
+        def blocks(est):  # a log taken 1 s at a time into one set of outputs, as one written out block by block
+            for k in range(0, m, BLOCK):
+                est.update(t[k:k + BLOCK], cmd[k:k + BLOCK], p_in[k:k + BLOCK], p_out[k:k + BLOCK], out=block)
+
+        in_blocks = median_rate(blocks)
+        block = None
         rows = [np.ascontiguousarray(a.T) for a in (cmd, p_in, p_out)]
         by_cylinder = median_rate(lambda est: est.update_by_cylinder(t, *rows))
         outs = [np.zeros((n, m)) for _ in range(4)] + [np.zeros((n, m), np.uint8)]
@@ -174,11 +186,12 @@ def speed(cal, circuit):
         per_sample = streaming(t[:4000], cmd, p_in, p_out, 1)  # a closed loop's way, for 2 s of the face
         observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
-              f"{batch:.3g} samples/s, through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
+              f"{batch:.3g} samples/s (in 1 s blocks into reused outputs {in_blocks:.3g}), through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
               f"in 10 ms chunks {100 * share:.1f} % of one core ({100 * observed:.1f} % with the load observer), one "
               f"sample per call (a closed loop) {100 * per_sample:.1f} %")
-        figures[label] = {"batch_samples_per_s": batch, "batch_by_cylinder_samples_per_s": by_cylinder,
+        figures[label] = {"batch_samples_per_s": batch, "batch_blocks_samples_per_s": in_blocks,
+                          "batch_by_cylinder_samples_per_s": by_cylinder,
                           "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
                           "streaming_core_share": share, "streaming_observer_core_share": observed,
                           "streaming_per_sample_core_share": per_sample}

@@ -131,3 +131,15 @@ def test_bad_face_logs_name_the_file_s_row(tmp_path, text, cylinder, message):
     with pytest.raises(DataError) as err:
         read_log(path, cylinder=cylinder)
     assert str(err.value).startswith(f"{path}: ") and message in str(err.value), str(err.value)
+
+
+def test_the_sample_rate_of_a_log_without_metadata_is_its_step_s():
+    """Without ``sample_rate_hz`` the rate comes from the median step: 2 kHz times made as
+    k × 0.5 ms in floating point step by 0.5 ms ± an ulp (1999.99999999 Hz by division), and a
+    count of samples taken from it (int(0.5 s × rate)) would come out one short: 2000 Hz."""
+    from hydrapos.io.tables import Log
+
+    for m in (4000, 200_000):
+        log = Log("f.csv", np.arange(m) * 5e-4, np.zeros(m, np.int8), {})
+        assert log.sample_rate == 2000.0 and int(0.5 * log.sample_rate) == 1000
+    assert Log("f.csv", np.arange(10) * 1e-3, np.zeros(10, np.int8), {}, metadata={"sample_rate_hz": 999.5}).sample_rate == 999.5

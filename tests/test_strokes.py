@@ -113,6 +113,33 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
         assert code != 0 and err.strip().count("\n") == 0 and ("no valve delays" in err or "goes with --self" in err)
 
 
+def test_a_face_log_calibrates_as_its_cylinders_logs_do(runs, tmp_path, capsys):
+    """A face's log (the three runs as cylinders A, B, C, their rows interleaved as a logger
+    writes them) gives what the three logs give one by one: the same self-calibration (every
+    number of the TOML but its date and source) and the same operating points."""
+    import json
+
+    import pandas as pd
+
+    paths = [str(r.to_parquet(tmp_path / f"run{i}.parquet")) for i, r in enumerate(runs)]
+    face = pd.concat([r.to_dataframe().assign(cylinder=name) for name, r in zip("ABC", runs)])
+    face.sort_values("time_s", kind="stable").to_parquet(tmp_path / "face.parquet", index=False)
+    texts = []
+    for args, name in (([str(tmp_path / "face.parquet")], "face"), (paths, "apart")):
+        code = main(["calibrate", "logs", *args, "--pipe", "DN20", "--self", "-o", str(tmp_path / f"{name}.toml")])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        texts.append([line for line in (tmp_path / f"{name}.toml").read_text().splitlines()
+                      if not line.startswith(("created", "source"))])
+        if name == "face":
+            assert "face.parquet (cylinder B): " in out  # its full strokes named by cylinder
+        code = main(["calibrate", "logs", *args, "--pipe", "DN20", "--json"])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        texts[-1].append([{k: v for k, v in row.items() if k != "log"} for row in json.loads(out)])
+    assert texts[0] == texts[1] and len(texts[0][-1]) == 9
+
+
 def test_observe_load_needs_a_supply_relation(tmp_path, capsys, dn20, runs):
     from dataclasses import replace
 

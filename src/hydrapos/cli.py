@@ -272,15 +272,18 @@ def calibrate_drops(file, as_json):
 @click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (not with --self).")
 def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_file, as_json):
     """Calibrate from bench or field LOGS: with a displacement sensor, from the steady part
-    of each stroke (Eq. 31); with --self, from full strokes, whose volume is known."""
+    of each stroke (Eq. 31); with --self, from full strokes, whose volume is known.
+
+    A log of a face (a `cylinder` column) gives every one of its cylinders: one calibration
+    for the face's cylinders of this pipe layout, fitted on all their strokes."""
     from hydrapos.calibration.points import calibrate_points, format_table
     from hydrapos.calibration.strokes import points_from_logs, self_calibrate
-    from hydrapos.io import read_log
+    from hydrapos.io import read_logs
 
     circuit = pick_circuit(preset, params_file)
     if delays_from and not self_cal:
         raise click.UsageError("--delays-from goes with --self")
-    data = [read_log(p) for p in logs]
+    data = [lg for p in logs for lg in read_logs(p)]
     if self_cal:
         from hydrapos.calibration.closure import describe_closures, fit_closures
         from hydrapos.calibration.model import Calibration, CalibrationError
@@ -335,25 +338,27 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_fil
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
 @click.option("--load-kn", "loads_kn", type=float, multiple=True,
               help="Each log's load [kN], + pushing the rod in (a bench's applied load), once per log in "
-                   "order; default 0. Logs at loads 5 kN apart make the stop delays lines in the load.")
+                   "order (a face's log: for every cylinder in it); default 0. Logs at loads 5 kN apart make the "
+                   "stop delays lines in the load.")
 @circuit_options
 def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file):
     """Identify the valve's response (the delays from a command to the flow starting and
     ending) from LOGS that have a displacement sensor (x_mm)."""
     from hydrapos.calibration.delays import identify_delays
     from hydrapos.calibration.model import Calibration
-    from hydrapos.io import read_log
+    from hydrapos.io import read_logs
 
     if loads_kn and len(loads_kn) != len(logs):
         raise click.UsageError(f"--load-kn given {len(loads_kn)} time(s) for {len(logs)} log(s): give it once per log")
     circuit = pick_circuit(preset, params_file)
-    loads = [v * 1e3 for v in loads_kn] if loads_kn else None
-    cal, rms = identify_delays([read_log(p) for p in logs], Calibration.load(cal_file), circuit.cylinder.stroke, pipe,
-                               loads=loads)
+    files = [read_logs(p) for p in logs]  # a face's file: each of its cylinders, under the file's load
+    data = [lg for f in files for lg in f]
+    loads = [v * 1e3 for v, f in zip(loads_kn, files) for _ in f] if loads_kn else None
+    cal, rms = identify_delays(data, Calibration.load(cal_file), circuit.cylinder.stroke, pipe, loads=loads)
     cal.save(output)
     d = {k: v * 1e3 for k, v in cal.delays.items()}
     at = f" at {cal.delays['delay_pressure'] / 1e6:.1f} MPa" if "delay_pressure" in cal.delays else ""
-    click.echo(f"valve delays from {len(logs)} log(s){at}: extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
+    click.echo(f"valve delays from {len(data)} log(s){at}: extend on {d['delay_on']:.0f} / off {d['delay_off']:.0f} ms, "
                f"retract on {d['delay_on_retract']:.0f} / off {d['delay_off_retract']:.0f} ms; "
                f"RMS stroke error over the moves {rms * 1e3:.2f} mm -> {output}")
     starts = [f"{text} {d[k]:.0f} ms" for k, text in (

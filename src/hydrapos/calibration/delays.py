@@ -162,7 +162,7 @@ def _identify(logs: list[Log], calibration: Calibration, stroke: float, pipe: st
     """Constant delays per direction for a set of logs at one load [N]."""
     for log in logs:
         if "x" not in log.channels:
-            raise CalibrationError(f"{log.path}: no x_mm column; identifying the valve's delays needs a displacement sensor")
+            raise CalibrationError(f"{log.name}: no x_mm column; identifying the valve's delays needs a displacement sensor")
     ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
     # fitted to the integration, the run-on's shape off (run_on_hold beyond any stop delay tried): where
     # a move ends and what the controllers lead by are the integration's, not the shaped output's

@@ -53,7 +53,7 @@ def points_from_logs(logs: list[Log], circuit: Circuit, pipe: str, window=(0.2, 
     stroke = circuit.cylinder.stroke
     for log in logs:
         if "x" not in log.channels:
-            raise CalibrationError(f"{log.path}: no x_mm column; use self-calibration (--self) for logs "
+            raise CalibrationError(f"{log.name}: no x_mm column; use self-calibration (--self) for logs "
                                    "without a displacement sensor")
         x = log.channels["x"]
         holds = hold_levels(log)
@@ -184,7 +184,7 @@ def full_strokes(log: Log) -> list[FullStroke]:
             start, stop = window
             seg = slice(start, stop)
             dt = np.diff(time[start - 1:stop])
-            out.append(FullStroke(str(log.path), "extend" if direction > 0 else "retract", start, stop,
+            out.append(FullStroke(log.name, "extend" if direction > 0 else "retract", start, stop,
                                   p_in[seg], p_out[seg], dt, holds[a]))
         last_stop = direction if window is not None else None
     return out

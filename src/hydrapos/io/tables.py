@@ -124,8 +124,17 @@ class Log:
         return len(self.time)
 
     @property
+    def name(self) -> str:
+        """The file, and the cylinder where the file holds several: how messages name the log."""
+        return str(self.path) if self.cylinder is None else f"{self.path} (cylinder {self.cylinder})"
+
+    @property
     def sample_rate(self) -> float:
-        return float(self.metadata.get("sample_rate_hz") or 1.0 / np.median(np.diff(self.time)))
+        """The metadata's ``sample_rate_hz``, else from the median time step, to 9 digits (a 2 kHz
+        log's steps in floating point give 1999.9999999..., and counts of samples taken from the
+        rate would come out one short)."""
+        rate = self.metadata.get("sample_rate_hz")
+        return float(rate) if rate else float(f"{1.0 / np.median(np.diff(self.time)):.9g}")
 
 
 def read_log(path: str | Path, cylinder: str | None = None) -> Log:

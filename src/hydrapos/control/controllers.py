@@ -34,6 +34,13 @@ FROZEN_SAMPLES = 50  # 25 ms at 2 kHz of an exactly repeated value: a frozen sen
 P_RANGE = (-0.5e6, 40e6)
 
 
+def _each(a, n: int, dtype=None) -> np.ndarray:
+    """``a`` as an array (n,): itself where it has that shape (a closed loop's readings, every
+    period: np.broadcast_to costs more than the rest of a check), else broadcast."""
+    a = np.asarray(a, dtype=dtype)
+    return a if a.shape == (n,) else np.broadcast_to(a, (n,))
+
+
 class Controller:
     """Base: the moves' bookkeeping and the safety rules; subclasses decide when to stop.
 
@@ -91,7 +98,7 @@ class Controller:
         are kept every sample."""
         wrong, found = np.zeros(self.n, dtype=bool), None
         for ch in self.channels:
-            v = np.broadcast_to(np.asarray(measured[ch], dtype=float), (self.n,))
+            v = _each(measured[ch], self.n, float)
             lo, hi = (P_RANGE if ch.startswith("p_") else (-0.05, self.stroke + 0.05))
             same = v == self._last[ch]
             self._same[ch] = np.where(same, self._same[ch] + 1, 0)
@@ -115,7 +122,7 @@ class Controller:
 
     def command(self, time: float, valve_cmd_now, measured: dict) -> np.ndarray:
         """The valve commands for the next period, (N,) in {−1, 0, +1}."""
-        now = np.broadcast_to(np.asarray(valve_cmd_now), (self.n,))
+        now = _each(valve_cmd_now, self.n)
         self._observe(time, now, measured)
         moving = self.status == "moving"
         if not moving.any():
@@ -250,7 +257,7 @@ class SensorFeedback(_CutOff):
         return self._last_x.copy()  # the sensor's
 
     def _observe(self, time, valve_cmd_now, measured):
-        self._last_x = np.broadcast_to(np.asarray(measured["x"], dtype=float), (self.n,)).copy()
+        self._last_x = _each(measured["x"], self.n, float).copy()
         i = self._k % self.window
         self._t[i] = time
         self._x[i] = self._last_x

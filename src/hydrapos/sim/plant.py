@@ -137,6 +137,8 @@ class Plant:
         self._flow_window = np.zeros((count, window))
         self._flow_sum = np.zeros(count)
         self._flow_at = 0
+        self._loads = None  # step(): each circuit's own load, and its constant arguments, made once
+        self._step_args = None
 
     @property
     def n(self) -> int:
@@ -165,28 +167,35 @@ class Plant:
 
     def step(self, command, external_force=None) -> Readings:
         """Advance every circuit by one sample period with ``command`` (N,) in {−1, 0, +1}."""
-        cmd = np.broadcast_to(np.asarray(command), (self.n,)).astype(np.int8)
+        n = self.n
+        cmd = np.asarray(command)
+        cmd = (cmd if cmd.shape == (n,) else np.broadcast_to(cmd, (n,))).astype(np.int8)
         if np.any(np.abs(cmd) > 1):
             raise SimulationError("valve command must be -1, 0 or +1")
-        given = np.asarray(external_force, dtype=object if external_force is None else None)
-        if given.dtype.kind in "fiu":  # a force for all or for each
-            fext = np.array(np.broadcast_to(given, (self.n,)), dtype=float)
-        else:  # None: each circuit's own load (for all, or for some)
-            fext = np.array([self._force(i, f) for i, f in enumerate(np.broadcast_to(given, (self.n,)))], dtype=float)
-        dt = self.settings.sample_dt
-        out, _ = self._kernel(cmd[:, None], np.full((self.n, 1), dt), np.zeros((self.n, 1), np.int8),
-                              fext[:, None], np.ones(self.n, np.int64), 1)
+        if external_force is None:  # each circuit's own load
+            if self._loads is None:
+                self._loads = np.array([self._force(i, None) for i in range(n)], dtype=float)
+            fext = self._loads
+        else:
+            given = np.asarray(external_force)
+            if given.dtype.kind in "fiu":  # a force for all or for each
+                fext = (given if given.shape == (n,) else np.broadcast_to(given, (n,))).astype(float)
+            else:  # one for each, None for a circuit's own load
+                fext = np.array([self._force(i, f) for i, f in enumerate(np.broadcast_to(given, (n,)))], dtype=float)
+        if self._step_args is None:  # one sample of duration dt, not until a stop, one step each
+            self._step_args = (np.full((n, 1), self.settings.sample_dt), np.zeros((n, 1), np.int8),
+                               np.ones(n, np.int64))
+        dur, until, n_steps = self._step_args
+        out, _ = self._kernel(cmd[:, None], dur, until, fext[:, None], n_steps, 1)
         true = _true_signals(out[:, 0, :])
-        raw = {k: v[:, None] for k, v in true.items()}
         q, at = true["q_return_valve"], self._flow_at
         self._flow_sum += q - self._flow_window[:, at]
         self._flow_window[:, at] = q
         self._flow_at = (at + 1) % self._flow_window.shape[1]
         if self._flow_at == 0:
             self._flow_sum = self._flow_window.sum(axis=1)
-        meas = measure(raw, self.sensors, self.rng, self.settings.sample_rate,
-                       (self._flow_sum / self._flow_window.shape[1])[:, None])
-        return Readings(self.clock.copy(), cmd.copy(), {k: v[:, 0] for k, v in meas.items()}, true)
+        meas = measure(true, self.sensors, self.rng, self.settings.sample_rate, self._flow_sum / self._flow_window.shape[1])
+        return Readings(self.clock.copy(), cmd.copy(), meas, true)
 
     def run(self, schedule: Sequence[Step] | Sequence[Sequence[Step]], metadata: dict | None = None) -> list[SimResult]:
         """Run a schedule (the same for all, or one per circuit); one result per circuit."""

@@ -91,9 +91,13 @@ def measure(true: dict[str, np.ndarray], settings: SensorSettings, rng: np.rando
     n_p = len(PRESSURE_CHANNELS)
     # every channel's standard normal noise in one draw, in the channels' order (the same numbers
     # as a draw per channel: Generator.normal(0, s) is s times the next standard normals)
-    z = rng.standard_normal((n_p + 2,) + np.shape(true["x"])) if settings.noise else np.zeros(n_p + 2)
-    for k, (channel, key) in enumerate(PRESSURE_CHANNELS.items()):
-        out[channel] = np.clip(true[key] + settings.pressure_sigma * z[k], 0.0, settings.pressure_range)
+    shape = (n_p + 2,) + np.shape(true["x"])
+    z = rng.standard_normal(shape) if settings.noise else np.zeros(shape)
+    pressures = np.stack([true[key] for key in PRESSURE_CHANNELS.values()])
+    # the sensors clip to their range: all channels at once (the clip is the same per element)
+    pressures = np.clip(pressures + settings.pressure_sigma * z[:n_p], 0.0, settings.pressure_range)
+    for k, channel in enumerate(PRESSURE_CHANNELS):
+        out[channel] = pressures[k]
     if flow_mean is None:
         flow_mean = moving_average(true["q_return_valve"], max(1, int(round(settings.flow_response_time * sample_rate))))
     out["flow"] = flow_mean + settings.flow_sigma * z[n_p]

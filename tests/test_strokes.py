@@ -1,6 +1,8 @@
 """Calibration from logs: steady strokes with a displacement sensor (Eq. 31), and
 self-calibration from full strokes without one."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -138,6 +140,98 @@ def test_a_face_log_calibrates_as_its_cylinders_logs_do(runs, tmp_path, capsys):
         assert code == 0, err
         texts[-1].append([{k: v for k, v in row.items() if k != "log"} for row in json.loads(out)])
     assert texts[0] == texts[1] and len(texts[0][-1]) == 9
+
+
+WORN = 0.8  # the fouled valve's port coefficient against the preset's
+
+
+@pytest.fixture(scope="module")
+def worn_face(dn20, tmp_path_factory):
+    """Two logs of a face of three cylinders, the middle one's valve fouled (its ports' k times
+    WORN), at 12 and 24 MPa: the files and the circuits, A and C the preset."""
+    import pandas as pd
+    from dataclasses import replace
+
+    worn = replace(dn20, valve=replace(dn20.valve, k=dn20.valve.k * WORN))
+    folder, paths = tmp_path_factory.mktemp("face"), []
+    for p, seed in ((12e6, 1), (24e6, 2)):
+        face = pd.concat([r.to_dataframe().assign(cylinder=name)
+                          for name, r in zip("ABC", Plant([dn20, worn, dn20], supply_pressure=p, seed=seed).run(CYCLE))])
+        paths.append(str(folder / f"face{p / 1e6:.0f}.parquet"))
+        face.sort_values("time_s", kind="stable").to_parquet(paths[-1], index=False)
+    return paths, (dn20, worn, dn20)
+
+
+def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_path, capsys):
+    """Self-calibration per cylinder on a face whose cylinder B has a fouled valve: B's k
+    against A's and C's is the steady model's flow ratio of the two circuits (the circuit's
+    physics, Eqs. 1-14, not the calibration: 0.898-0.899 at 12-24 MPa, the valve being one of
+    several restrictions in series), and on runs none of the calibration saw (9-30 MPa, partial
+    moves, other seeds) every cylinder's stroke is within 11 mm, where the face's one k misses
+    B by ~60 mm and A, C by ~33 (it is fitted on the mixture). Measured: A and C 5.5-6.8 mm (a
+    face of three good cylinders calibrated alike: 5.8-6.7), B 5.5 / 6.3 / 10.3 at 9 / 18 / 30
+    MPa; B's 30 MPa is its starts' and stops' transients (its steady speed within 1.3 %, as A's),
+    whose valve delays are the face's: 11 is the issue's 9 mm and those 2 mm."""
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.estimation import StrokeEstimator
+
+    paths, (good, worn, _) = worn_face
+    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "--per-cylinder", "-o", str(tmp_path / "cyl.toml")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "k per cylinder against the face's" in out
+    cal = Calibration.load(tmp_path / "cyl.toml")
+    assert len(cal.cylinders) == 6 and all(v.n_strokes == 2 for v in cal.cylinders.values())
+    for d in ("extend", "retract"):
+        a, b, c = (cal.cylinders[(name, "DN20", d)].factor for name in "ABC")
+        truth = float(np.mean([solve(worn, d, p, 0.05e6).flow / solve(good, d, p, 0.05e6).flow for p in (12e6, 24e6)]))
+        assert b / a == pytest.approx(truth, rel=0.005) and c / a == pytest.approx(1.0, abs=0.003), d
+        assert cal.model("DN20", d, "B").k == pytest.approx(cal.model("DN20", d).k * b)
+        assert cal.model("DN20", d, "Z") == cal.model("DN20", d)  # a cylinder it has not seen: the face's
+    unseen = [Step(0, 1.0), Step(1, 12.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0), Step(-1, 30.0, True),
+              Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
+    for p, seed in ((9e6, 8), (18e6, 7), (30e6, 9)):
+        for name, r in zip("ABC", Plant(list(worn_face[1]), supply_pressure=p, seed=seed).run(unseen)):
+            log = r.as_log("sim", displacement=False)
+            errors = []
+            for names in ([name], None):  # its own k; the face's
+                est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", cylinders=names)
+                x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
+                errors.append(np.max(np.abs(x - r.true["x"])))
+            assert errors[0] <= 11e-3 and errors[1] > 4 * errors[0], (p, name, errors)
+    # the estimate of the face takes each cylinder's own k, and says so
+    code = main(["estimate", paths[0], "--calibration", str(tmp_path / "cyl.toml"), "--pipe", "DN20",
+                 "-o", str(tmp_path / "est.parquet")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "B: " in out and "(its own extend k x0.9" in out
+
+
+def test_per_cylinder_calibration_needs_a_face_s_logs(runs, worn_face, tmp_path, capsys):
+    log = str(runs[0].to_parquet(tmp_path / "one.parquet"))
+    for args, says in (([log, "--self", "--per-cylinder"], f"{log}: no cylinder column"),
+                       ([worn_face[0][0], "--per-cylinder"], "--per-cylinder goes with --self")):
+        code = main(["calibrate", "logs", *args, "--pipe", "DN20"])
+        _, err = capsys.readouterr()
+        assert code != 0 and says in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
+    from hydrapos.calibration.model import Calibration, CalibrationError, CylinderK
+    from dataclasses import replace
+
+    cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=False)
+    replace(cal, cylinders={("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}).save(tmp_path / "ok.toml")
+    assert Calibration.load(tmp_path / "ok.toml").cylinders == {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}
+    text = (tmp_path / "ok.toml").read_text()
+    for old, new, says in (("k_factor = 0.95", "k_factor = -1.0", "cylinder[1]: k_factor -1 out of range"),
+                           ('pipe = "DN20"\ndirection = "extend"\nk_factor', 'pipe = "DN10"\ndirection = "extend"\nk_factor',
+                            "cylinder[1]: no extend model for pipe 'DN10'"),
+                           ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'")):
+        assert old in text, old
+        (tmp_path / "bad.toml").write_text(text.replace(old, new))
+        with pytest.raises(CalibrationError, match=re.escape(says)):
+            Calibration.load(tmp_path / "bad.toml")
 
 
 def test_observe_load_needs_a_supply_relation(tmp_path, capsys, dn20, runs):

@@ -268,22 +268,30 @@ def calibrate_drops(file, as_json):
 @click.option("--delays-from", "delays_from", type=click.Path(dir_okay=False, path_type=Path),
               help="With --self: keep the valve delays of this calibration (TOML; identified on a cylinder with "
                    "a displacement sensor and the same valve and hoses) and refit only k and F.")
+@click.option("--per-cylinder", "per_cylinder", is_flag=True,
+              help="With --self, on a face's logs (a cylinder column): also each cylinder's own k from its own "
+                   "full strokes (F the face's), for valves that age apart; the estimator takes them by name.")
 @circuit_options
 @click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (not with --self).")
-def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_file, as_json):
+def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, preset, params_file, as_json):
     """Calibrate from bench or field LOGS: with a displacement sensor, from the steady part
     of each stroke (Eq. 31); with --self, from full strokes, whose volume is known.
 
     A log of a face (a `cylinder` column) gives every one of its cylinders: one calibration
-    for the face's cylinders of this pipe layout, fitted on all their strokes."""
+    for the face's cylinders of this pipe layout, fitted on all their strokes, and with
+    --per-cylinder each cylinder's k against it."""
     from hydrapos.calibration.points import calibrate_points, format_table
-    from hydrapos.calibration.strokes import points_from_logs, self_calibrate
+    from hydrapos.calibration.strokes import need_cylinders, points_from_logs, self_calibrate
     from hydrapos.io import read_logs
 
     circuit = pick_circuit(preset, params_file)
     if delays_from and not self_cal:
         raise click.UsageError("--delays-from goes with --self")
+    if per_cylinder and not self_cal:
+        raise click.UsageError("--per-cylinder goes with --self")
     data = [lg for p in logs for lg in read_logs(p)]
+    if per_cylinder:
+        need_cylinders([lg.name for lg in data if lg.cylinder is None])
     if self_cal:
         from hydrapos.calibration.closure import describe_closures, fit_closures
         from hydrapos.calibration.model import Calibration, CalibrationError
@@ -316,6 +324,13 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, preset, params_fil
             from hydrapos.calibration.supply import describe_supply
 
             click.echo(describe_supply(cal.supply).replace(" moves:", source))
+        if per_cylinder:
+            from dataclasses import replace
+
+            from hydrapos.calibration.strokes import cylinder_factors, describe_factors
+
+            cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
+            click.echo(describe_factors(cal.cylinders, [lg.cylinder for lg in data]))
     else:
         fit = calibrate_points(points_from_logs(data, circuit, pipe), circuit)
         cal = fit.calibration
@@ -410,8 +425,8 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "
                                "calibration has not got; calibrate from logs (`hydrapos calibrate logs`)")
     settings = EstimatorSettings(observe_load=observe_load)
-    estimates = _estimate_logs(logs, lambda n: StrokeEstimator.from_calibration(
-        cal, circuit.cylinder.stroke, pipe=pipe, n=n, settings=settings))
+    estimates = _estimate_logs(logs, lambda names: StrokeEstimator.from_calibration(
+        cal, circuit.cylinder.stroke, pipe=pipe, cylinders=names, settings=settings))
     frames = []
     for lg, o in zip(logs, estimates):
         df = pd.DataFrame({"time_s": lg.time, "valve_cmd": lg.valve_cmd, "x_est_mm": o["x"] * 1e3,
@@ -434,8 +449,11 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         click.echo(f"{log}: {len(logs)} cylinders, {len(table)} samples -> {output}")
     for lg, df in zip(logs, frames):
         lead = f"  {lg.cylinder}: {len(df)} samples" if len(logs) > 1 else f"{log}: {len(df)} samples -> {output}"
+        own = [f"{d} k x{cal.cylinders[key].factor:.3f}" for d in ("extend", "retract")
+               if (key := (lg.cylinder, cal.model(pipe, d).pipe, d)) in cal.cylinders]
+        own = f" (its own {', '.join(own)})" if own else " (the face's k)" if cal.cylinders else ""
         click.echo(f"{lead}; final stroke {df['x_est_mm'].iloc[-1]:.1f} +/- {df['sigma_mm'].iloc[-1]:.1f} mm, "
-                   f"{int(df['flag_stop_detected'].sum())} stops detected, {int(df['flag_bad_sample'].sum())} bad samples")
+                   f"{int(df['flag_stop_detected'].sum())} stops detected, {int(df['flag_bad_sample'].sum())} bad samples{own}")
         if "x_sensor_mm" in df:
             err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "
@@ -449,8 +467,8 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
 
 def _estimate_logs(logs, make) -> list[dict[str, np.ndarray]]:
     """Each log's estimate (:meth:`StrokeEstimator.update`'s arrays). Logs on one time axis (a
-    face's logger samples every cylinder at once) run together through one estimator of N
-    cylinders, ``make(N)``; a log on a time axis of its own, alone."""
+    face's logger samples every cylinder at once) run together through one estimator of their N
+    cylinders, ``make(names)``; a log on a time axis of its own, alone."""
     groups: list[list[int]] = []
     for i, lg in enumerate(logs):
         group = next((g for g in groups if np.array_equal(logs[g[0]].time, lg.time)), None)
@@ -463,7 +481,7 @@ def _estimate_logs(logs, make) -> list[dict[str, np.ndarray]]:
         def stack(get):
             return np.column_stack([get(logs[i]) for i in group])
 
-        o = make(len(group)).update(logs[group[0]].time, stack(lambda lg: lg.valve_cmd),
+        o = make([logs[i].cylinder for i in group]).update(logs[group[0]].time, stack(lambda lg: lg.valve_cmd),
                                     stack(lambda lg: lg.channels["p_in"]), stack(lambda lg: lg.channels["p_out"]))
         for col, i in enumerate(group):
             estimates[i] = {key: v[:, col] for key, v in o.items()}

@@ -68,6 +68,17 @@ class FlowModel:
         return (1.0 if self.extending else -1.0) * self.flow(p_in, p_out, load) / self.area_in
 
 
+@dataclass(frozen=True)
+class CylinderK:
+    """One cylinder's flow coefficient against its face's, from its own full strokes
+    (:func:`calibration.strokes.cylinder_factors`): its model is the face's with k times
+    ``factor``."""
+
+    factor: float
+    sigma: float  # standard error; nan where nothing judges it (one stroke, no other cylinder with two)
+    n_strokes: int
+
+
 @dataclass
 class Calibration:
     """Flow models by (pipe, direction), with where they came from."""
@@ -80,18 +91,31 @@ class Calibration:
     delays: dict[str, float] = field(default_factory=dict)
     #: the load-independent supply relation (``calibration.supply``), where the data gave one
     supply: SupplyModel | None = None
+    #: (cylinder, pipe, direction) -> that cylinder's k against the model's, where a face was
+    #: calibrated per cylinder (``calibrate logs --self --per-cylinder``)
+    cylinders: dict[tuple[str, str, str], CylinderK] = field(default_factory=dict)
 
-    def model(self, pipe: str | None, direction: str) -> FlowModel:
+    def model(self, pipe: str | None, direction: str, cylinder: str | None = None) -> FlowModel:
+        """The model of a pipe layout and direction; with ``cylinder``, that cylinder's own
+        where the calibration has one (k scaled, its uncertainty with the factor's), else the
+        pipe layout's."""
         pipes = sorted({p for p, _ in self.models})
         if pipe is None:
             if len(pipes) != 1:
                 raise CalibrationError(f"the calibration holds pipe layouts {', '.join(pipes)}: choose one")
             pipe = pipes[0]
         try:
-            return self.models[(pipe, direction)]
+            model = self.models[(pipe, direction)]
         except KeyError:
             raise CalibrationError(f"the calibration has no {direction} model for pipe {pipe!r} "
                                    f"(has: {', '.join(f'{p} {d}' for p, d in sorted(self.models))})") from None
+        own = self.cylinders.get((cylinder, pipe, direction)) if cylinder is not None else None
+        if own is None:
+            return model
+        from dataclasses import replace
+
+        sigma = np.hypot(model.k_sigma * own.factor, model.k * np.nan_to_num(own.sigma))
+        return replace(model, k=model.k * own.factor, k_sigma=float(sigma))
 
     def save(self, path: str | Path) -> None:
         rows = []
@@ -123,6 +147,10 @@ class Calibration:
         doc = {"calibration": meta, "model": rows}
         if self.supply is not None:
             doc["supply"] = self.supply.to_table()
+        if self.cylinders:
+            doc["cylinder"] = [{"cylinder": c, "pipe": p, "direction": d, "k_factor": own.factor,
+                                "k_factor_sigma": own.sigma, "n_strokes": own.n_strokes}
+                               for (c, p, d), own in self.cylinders.items()]
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 
     @classmethod
@@ -170,4 +198,18 @@ class Calibration:
         from hydrapos.calibration.supply import SupplyModel
 
         supply = SupplyModel.from_table(doc["supply"], str(path)) if "supply" in doc else None
-        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply)
+        cylinders = {}
+        for i, row in enumerate(doc.get("cylinder", []), start=1):
+            try:
+                key = (str(row["cylinder"]), str(row["pipe"]), str(row["direction"]))
+                own = CylinderK(float(row["k_factor"]), float(row.get("k_factor_sigma", "nan")), int(row.get("n_strokes", 0)))
+            except KeyError as e:
+                raise CalibrationError(f"{path}: cylinder[{i}]: missing field {e.args[0]!r}") from None
+            except (TypeError, ValueError) as e:
+                raise CalibrationError(f"{path}: cylinder[{i}]: {e}") from None
+            if key[1:] not in models:
+                raise CalibrationError(f"{path}: cylinder[{i}]: no {key[2]} model for pipe {key[1]!r} to scale")
+            if not 0.0 < own.factor < 10.0:
+                raise CalibrationError(f"{path}: cylinder[{i}]: k_factor {own.factor:g} out of range (0, 10)")
+            cylinders[key] = own
+        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply, cylinders)

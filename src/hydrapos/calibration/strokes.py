@@ -14,6 +14,13 @@ over the time the fluid flowed. One stroke fixes k for an assumed F; strokes at 
 pressures fix F too (least squares on the strokes' relative volume error). This is what lets
 a face recalibrate itself as valves and emulsion age.
 
+**Per cylinder** (:func:`cylinder_factors`): a face's cylinders share one fit, and each then
+gets its own k from its own full strokes, F kept the face's. Assumed: what ages apart is the
+flow coefficient (a valve's worn or fouled ports, a hose's deposits), not the opposing force
+(friction and cracking pressures of one design); and the cylinders see the same supply, so the
+full strokes' own bias (their window runs a little long) is the same for all and cancels in
+the ratio.
+
 Stops are found from the pressure signature: in hold p_in shows the supply pressure; while
 the piston moves the supply line and the pump's relief characteristic drop it; when the
 piston stops that drop vanishes. The flow starts where the drop (20 ms means) rises through
@@ -28,7 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hydrapos.calibration.chamber import compression_settings
-from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.calibration.model import Calibration, CalibrationError, CylinderK, FlowModel
 from hydrapos.calibration.supply import fit_supply_strokes, line_factors
 from hydrapos.io.tables import Log, Points
 from hydrapos.params import Circuit
@@ -130,6 +137,7 @@ class FullStroke:
 
     log: str
     direction: str
+    cylinder: str | None  # of a face's log; None for one cylinder's
     start: int  # first sample of the flow (the supply drop rising through half its level)
     stop: int  # the sample where the piston reached the stop (the drop falling through it)
     p_in: np.ndarray
@@ -184,10 +192,17 @@ def full_strokes(log: Log) -> list[FullStroke]:
             start, stop = window
             seg = slice(start, stop)
             dt = np.diff(time[start - 1:stop])
-            out.append(FullStroke(log.name, "extend" if direction > 0 else "retract", start, stop,
+            out.append(FullStroke(log.name, "extend" if direction > 0 else "retract", log.cylinder, start, stop,
                                   p_in[seg], p_out[seg], dt, holds[a]))
         last_stop = direction if window is not None else None
     return out
+
+
+def _integrals(strokes: list[FullStroke], areas, force: float, exponent: float = 0.5) -> np.ndarray:
+    """∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt over each stroke's flow: k times it is the volume."""
+    a_in, a_out = areas
+    return np.array([np.nansum(np.maximum(a_in * s.p_in - a_out * s.p_out - force, 0.0) ** exponent * s.dt)
+                     for s in strokes])
 
 
 def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: float) -> tuple[float, float, float, float]:
@@ -195,8 +210,7 @@ def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: floa
     a_in, a_out = areas
 
     def integral(force):
-        return np.array([np.nansum(np.sqrt(np.maximum(a_in * s.p_in - a_out * s.p_out - force, 0.0)) * s.dt)
-                         for s in strokes])
+        return _integrals(strokes, areas, force)
 
     if len(strokes) == 1:
         k = volume / float(integral(force0)[0])
@@ -264,3 +278,60 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
         except CalibrationError:
             pass  # no closure with both directions: the full strokes' fit stands
     return cal, strokes
+
+
+def need_cylinders(unnamed: list[str]) -> None:
+    """A calibration per cylinder names its cylinders: an error naming the first of ``unnamed``
+    (logs, or strokes' logs, without a cylinder), if any."""
+    if unnamed:
+        raise CalibrationError(f"{unnamed[0]}: no cylinder column: a calibration per cylinder needs a face's "
+                               "log (or logs) naming each row's cylinder")
+
+
+def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> dict[tuple[str, str, str], CylinderK]:
+    """Each cylinder's k against the face's, per direction, from the full strokes of a face's
+    logs (every stroke's ``cylinder`` set) and the face's calibration ``cal``.
+
+    Per stroke, with the face's F and exponent, k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt
+    (V = stroke × A_in, as :func:`self_calibrate`'s); a cylinder's factor is the mean of its k_s over the mean of every
+    stroke's (the face's fit has the same strokes behind it). Its standard error is the pooled
+    scatter of the strokes about their cylinder's mean (over the cylinders with two or more)
+    over √(its strokes). Keyed (cylinder, pipe, direction), as :attr:`Calibration.cylinders`.
+    """
+    need_cylinders([s.log for s in strokes if s.cylinder is None])
+    out = {}
+    for direction in ("extend", "retract"):
+        own = [s for s in strokes if s.direction == direction]
+        if not own:
+            continue
+        m = cal.model(pipe, direction)
+        # k_s up to V, which every stroke of a direction shares and the ratio cancels
+        k = 1.0 / _integrals(own, (m.area_in, m.area_out), m.force, m.exponent)
+        ratio = k / k.mean()
+        names = sorted({s.cylinder for s in own})
+        groups = {c: ratio[[s.cylinder == c for s in own]] for c in names}
+        spread = [g - g.mean() for g in groups.values() if len(g) > 1]
+        dof = sum(len(g) - 1 for g in spread)
+        scatter = float(np.sqrt(sum(float(g @ g) for g in spread) / dof)) if dof else np.nan
+        for c, g in groups.items():
+            out[(c, pipe, direction)] = CylinderK(float(g.mean()), scatter / np.sqrt(len(g)), len(g))
+    return out
+
+
+def describe_factors(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[str]) -> str:
+    """The per-cylinder table: each of ``cylinders`` (in the order given, once) and direction,
+    its k against the face's ± its standard error (strokes), or the face's where it had no full
+    stroke."""
+    lines = ["k per cylinder against the face's (from its own full strokes; F the face's):",
+             f"  {'cylinder':12s} {'extend':24s} retract"]
+    for c in dict.fromkeys(cylinders):
+        cells = []
+        for d in ("extend", "retract"):
+            own = next((v for (name, _, dd), v in factors.items() if name == c and dd == d), None)
+            if own is None:
+                cells.append("the face's (no full stroke)")
+            else:
+                sig = f" +/- {own.sigma:.3f}" if np.isfinite(own.sigma) else ""
+                cells.append(f"{own.factor:.3f}{sig} ({own.n_strokes})")
+        lines.append(f"  {c:12s} {cells[0]:24s} {cells[1]}")
+    return "\n".join(lines)

@@ -24,6 +24,7 @@ What it does at each sample (``estimation/kernel.py``):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -300,14 +301,24 @@ class StrokeEstimator:
         self.state[:, EK.AT_STOP] = (x0 <= 0.0) | (x0 >= self.prm[:, EK.STROKE])
 
     @classmethod
-    def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None, **kw):
+    def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None,
+                         cylinders: Sequence[str | None] | None = None, **kw):
         """An estimator with a calibration's models; its leave-one-out error as ``sigma_rel`` and
-        its identified valve delays, where it has them."""
+        its identified valve delays, where it has them. ``cylinders``: the names of a face's
+        cylinders, one estimator column each, each with its own k where the calibration has it
+        (:attr:`Calibration.cylinders`), else the pipe layout's."""
         from dataclasses import replace
 
-        ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+        if cylinders is None:
+            ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+        else:
+            if kw.pop("n", len(cylinders)) != len(cylinders):
+                raise HydraposError("n and cylinders disagree: give one of them")
+            ext = [calibration.model(pipe, "extend", c) for c in cylinders]
+            ret = [calibration.model(pipe, "retract", c) for c in cylinders]
         settings = kw.pop("settings", None) or EstimatorSettings()
-        sigma = max(ext.loo_rms_error_pct, ret.loo_rms_error_pct) / 100.0
+        sigma = max(calibration.model(pipe, "extend").loo_rms_error_pct,
+                    calibration.model(pipe, "retract").loo_rms_error_pct) / 100.0
         if np.isfinite(sigma):
             settings = replace(settings, sigma_rel=max(sigma, 1e-3))
         if calibration.delays:

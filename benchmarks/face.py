@@ -1,0 +1,124 @@
+"""Self-calibration of a face per cylinder, measured on simulator data.
+
+    python benchmarks/face.py [--json FILE] [--cylinders N] [--seed S]
+
+A face of N cylinders (default 24) of the paper-dn20 preset whose valves have aged apart: each
+valve's port coefficient (both sections, P->C and C->T) times a factor drawn log-normal (sigma
+10 %), and each cylinder's friction (static and Coulomb) times one drawn uniform in 0.7-1.3
+(seals worn apart: what the per-cylinder k assumes does not age, to see what it costs). Each
+cylinder is a circuit of its own (its own supply at the set pressure; a face's shared main line
+and its neighbours' moves are not in the simulation). Calibrated without a displacement sensor
+from two logs of the face (12 and 24 MPa, each cylinder extending, retracting and extending to
+its stops), the way ``hydrapos calibrate logs --self`` and ``--self --per-cylinder`` do; then
+estimated on three runs none of it saw (9, 18, 30 MPa, other seeds, partial moves between full
+ones). Prints:
+
+- each cylinder's k found against the face's, beside the truth: the steady model's flow of that
+  cylinder's circuit over the preset's (Eqs. 1-14), both over their face means;
+- over the cylinders, the median, 95th percentile and worst of each cylinder's worst stroke error
+  at 5-10 MPa (the 9 MPa run) and 10-31.5 MPa (18 and 30), for the face's one k and F and for
+  each cylinder's own k.
+
+Target (issue 4, the estimator after self-calibration alone): <= 9 mm at 10-31.5 MPa and <= 18 mm
+at 5-10 MPa.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from hydrapos.calibration.strokes import cylinder_factors, self_calibrate
+from hydrapos.estimation import StrokeEstimator
+from hydrapos.params import load_preset
+from hydrapos.physics.operating_point import solve
+from hydrapos.sim.plant import Plant, Step
+
+CALIBRATE = [Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
+             Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 0.5)]
+UNSEEN = [Step(0, 1.0), Step(1, 20.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0), Step(-1, 30.0, True),
+          Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
+CAL_RUNS = ((12e6, 1), (24e6, 2))
+UNSEEN_RUNS = ((9e6, 11), (18e6, 12), (30e6, 13))
+
+
+def aged_face(n: int, seed: int):
+    """The face's circuits and their draws: valve factors (log-normal, sigma 0.1) and friction
+    factors (uniform 0.7-1.3)."""
+    base = load_preset("paper-dn20")
+    rng = np.random.default_rng(seed)
+    valve = np.exp(rng.normal(0.0, 0.1, n))
+    friction = rng.uniform(0.7, 1.3, n)
+    circuits = [replace(base, valve=replace(base.valve, k=base.valve.k * v),
+                        load=replace(base.load, static_friction=base.load.static_friction * f,
+                                     coulomb_friction=base.load.coulomb_friction * f))
+                for v, f in zip(valve, friction)]
+    return base, circuits, valve, friction
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
+    ap.add_argument("--cylinders", type=int, default=24, help="cylinders of the face (default 24)")
+    ap.add_argument("--seed", type=int, default=2026, help="seed of the face's draws (default 2026)")
+    args = ap.parse_args(argv)
+    base, circuits, valve, friction = aged_face(args.cylinders, args.seed)
+    names = [f"{i + 1:03d}" for i in range(args.cylinders)]
+    t0 = time.perf_counter()
+    logs = [replace(r.as_log(f"face-{p / 1e6:.0f}MPa", displacement=False), cylinder=c)
+            for p, seed in CAL_RUNS for c, r in zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
+    t_sim = time.perf_counter() - t0
+    cal, strokes = self_calibrate(logs, base, "DN20")
+    cal = replace(cal, cylinders=cylinder_factors(strokes, cal, "DN20"))
+    t_cal = time.perf_counter() - t0 - t_sim
+    print(f"{args.cylinders} cylinders (valves' k x {valve.min():.2f}-{valve.max():.2f}, friction x "
+          f"{friction.min():.2f}-{friction.max():.2f}, seed {args.seed}); calibration logs simulated in {t_sim:.1f} s, "
+          f"self-calibrated per cylinder in {t_cal:.1f} s ({len(strokes)} full strokes)")
+
+    figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}, "errors_mm": {}}
+    for d in ("extend", "retract"):
+        truth = np.array([np.mean([solve(c, d, p, 0.05e6).flow / solve(base, d, p, 0.05e6).flow for p, _ in CAL_RUNS])
+                          for c in circuits])
+        found = np.array([cal.cylinders[(c, "DN20", d)].factor for c in names])
+        miss = found / found.mean() / (truth / truth.mean()) - 1.0
+        print(f"  {d:8s} k against the face's: truth {truth.min() / truth.mean():.3f}-{truth.max() / truth.mean():.3f}, "
+              f"found within {100 * np.sqrt(np.mean(miss ** 2)):.2f} % rms, {100 * np.max(np.abs(miss)):.2f} % worst")
+        figures["factors"][d] = {"rms_miss_pct": 100 * float(np.sqrt(np.mean(miss ** 2))),
+                                 "max_miss_pct": 100 * float(np.max(np.abs(miss)))}
+
+    worst = {"face": np.zeros((len(UNSEEN_RUNS), args.cylinders)), "per cylinder": np.zeros((len(UNSEEN_RUNS), args.cylinders))}
+    for i, (p, seed) in enumerate(UNSEEN_RUNS):
+        for j, (c, r) in enumerate(zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
+            log = r.as_log("unseen", displacement=False)
+            for label, cyl in (("face", None), ("per cylinder", [c])):
+                est = StrokeEstimator.from_calibration(cal, base.cylinder.stroke, pipe="DN20", cylinders=cyl)
+                x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
+                worst[label][i, j] = 1e3 * np.max(np.abs(x - r.true["x"]))
+    bands = {"5-10 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p < 10e6],
+             "10-31.5 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p >= 10e6]}
+    print("  each cylinder's worst stroke error on the unseen runs (mm), over the cylinders: median / p95 / worst")
+    for label, w in worst.items():
+        cells = []
+        for band, rows in bands.items():
+            per = w[rows].max(axis=0)
+            q = [float(np.median(per)), float(np.percentile(per, 95)), float(per.max())]
+            cells.append(f"{band} {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f}")
+            figures["errors_mm"].setdefault(label, {})[band] = dict(zip(("median", "p95", "max"), q))
+        print(f"    {label:13s} " + ";  ".join(cells))
+    per = worst["per cylinder"].max(axis=0)
+    j = int(np.argmax(per))
+    print(f"  the worst cylinder with its own k: {names[j]} (valve k x {valve[j]:.2f}, friction x {friction[j]:.2f}), "
+          f"{per[j]:.1f} mm; its worst with the face's {worst['face'][:, j].max():.1f} mm")
+    figures["per_cylinder"] = {"valve_factor": valve.tolist(), "friction_factor": friction.tolist(),
+                               **{f"worst_mm_{label.replace(' ', '_')}": w.max(axis=0).tolist() for label, w in worst.items()}}
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -17,10 +17,15 @@ ones). Prints:
   cylinder's circuit over the preset's (Eqs. 1-14), both over their face means;
 - over the cylinders, the median, 95th percentile and worst of each cylinder's worst stroke error
   at 5-10 MPa (the 9 MPa run) and 10-31.5 MPa (18 and 30), for the face's one k and F and for
-  each cylinder's own k.
+  each cylinder's own k;
+- in closed loop (``--no-control`` leaves it out), every cylinder of the face moved once
+  extending (200 -> 700 mm) and once retracting (700 -> 250 mm) at 9, 18 and 30 MPa after a 1 s
+  rest: the final position error's median, 95th percentile and worst over those moves per band,
+  for time-based control (today's practice: the design's speed at 20 MPa for every cylinder),
+  pressure-based control with the face's one k, and pressure-based with each cylinder's own.
 
-Target (issue 4, the estimator after self-calibration alone): <= 9 mm at 10-31.5 MPa and <= 18 mm
-at 5-10 MPa.
+Targets (issue 4, the estimator after self-calibration alone; issue 5, pressure-based control's
+p95): <= 9 mm at 10-31.5 MPa and <= 18 mm at 5-10 MPa.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from hydrapos.calibration.strokes import cylinder_factors, self_calibrate
+from hydrapos.control.compare import REFERENCE_MPA
+from hydrapos.control.controllers import PressureBased, TimeBased
+from hydrapos.control.loop import run_moves
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.params import load_preset
 from hydrapos.physics.operating_point import solve
@@ -45,6 +53,17 @@ UNSEEN = [Step(0, 1.0), Step(1, 20.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0
           Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
 CAL_RUNS = ((12e6, 1), (24e6, 2))
 UNSEEN_RUNS = ((9e6, 11), (18e6, 12), (30e6, 13))
+MOVES = ((0.2, 0.7), (0.7, 0.25))  # m: (start, target) of the closed loop's extension and retraction
+CONTROL_MPA = (9.0, 18.0, 30.0)
+
+
+def band(p_mpa: float) -> str:
+    return "5-10 MPa" if p_mpa < 10.0 else "10-31.5 MPa"
+
+
+def quantiles(values) -> list[float]:
+    v = np.asarray(values)
+    return [float(np.median(v)), float(np.percentile(v, 95)), float(v.max())]
 
 
 def aged_face(n: int, seed: int):
@@ -66,6 +85,7 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
     ap.add_argument("--cylinders", type=int, default=24, help="cylinders of the face (default 24)")
     ap.add_argument("--seed", type=int, default=2026, help="seed of the face's draws (default 2026)")
+    ap.add_argument("--no-control", action="store_true", help="leave the closed loop out")
     args = ap.parse_args(argv)
     base, circuits, valve, friction = aged_face(args.cylinders, args.seed)
     names = [f"{i + 1:03d}" for i in range(args.cylinders)]
@@ -116,8 +136,38 @@ def main(argv=None):
           f"{per[j]:.1f} mm; its worst with the face's {worst['face'][:, j].max():.1f} mm")
     figures["per_cylinder"] = {"valve_factor": valve.tolist(), "friction_factor": friction.tolist(),
                                **{f"worst_mm_{label.replace(' ', '_')}": w.max(axis=0).tolist() for label, w in worst.items()}}
+    if not args.no_control:
+        figures["control_mm"] = closed_loop(base, circuits, names, cal)
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
+
+
+def closed_loop(base, circuits, names, cal) -> dict:
+    """Every cylinder's final error [mm] in closed loop per strategy, as median / p95 / worst per band."""
+    stroke, n = base.cylinder.stroke, len(circuits)
+    speeds = [abs(float(solve(base, d, REFERENCE_MPA * 1e6, 0.05e6).speed)) for d in ("extend", "retract")]
+    strategies = {
+        "time-based": lambda: TimeBased(stroke, *speeds, n=n),
+        "pressure, face's k": lambda: PressureBased(replace(cal, cylinders={}), stroke, pipe="DN20", n=n),
+        "pressure, own k": lambda: PressureBased(cal, stroke, pipe="DN20", cylinders=names),
+    }
+    errors = {label: {"5-10 MPa": [], "10-31.5 MPa": []} for label in strategies}
+    t0 = time.perf_counter()
+    for i, p in enumerate(CONTROL_MPA):
+        for x0, target in MOVES:
+            for label, make in strategies.items():
+                plant = Plant(circuits, supply_pressure=p * 1e6, x0=x0, seed=30 + i)
+                plant.run([Step(0, 0.5)])  # settled before the controller watches
+                for r in run_moves(plant, make(), np.full(n, target), rest=1.0):
+                    errors[label][band(p)].append(1e3 * abs(r.error))
+    print(f"  closed loop, final error (mm) over {n} cylinders x 2 moves per pressure, median / p95 / worst "
+          f"({time.perf_counter() - t0:.0f} s):")
+    out = {}
+    for label, per_band in errors.items():
+        out[label] = {b: dict(zip(("median", "p95", "max"), quantiles(v))) for b, v in per_band.items()}
+        print(f"    {label:20s} " + ";  ".join(f"{b} " + " / ".join(f"{q:.1f}" for q in quantiles(v))
+                                              for b, v in per_band.items()))
+    return out
 
 
 if __name__ == "__main__":

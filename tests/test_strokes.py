@@ -172,6 +172,8 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     face of three good cylinders calibrated alike: 5.8-6.7), B 5.5 / 6.3 / 10.3 at 9 / 18 / 30
     MPa; B's 30 MPa is its starts' and stops' transients (its steady speed within 1.3 %, as A's),
     whose valve delays are the face's: 11 is the issue's 9 mm and those 2 mm."""
+    from dataclasses import replace
+
     from hydrapos.calibration.model import Calibration
     from hydrapos.estimation import StrokeEstimator
 
@@ -199,6 +201,18 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
                 x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
                 errors.append(np.max(np.abs(x - r.true["x"])))
             assert errors[0] <= 11e-3 and errors[1] > 4 * errors[0], (p, name, errors)
+    # in closed loop (pressure-based control, 18 MPa, 200 -> 700 and 700 -> 250 mm after a 1 s rest):
+    # measured 1.3-3.2 mm with their own k; with the face's, B 29.5-32.7 mm and A, C 16.8-20.6
+    from hydrapos.control.controllers import PressureBased
+    from hydrapos.control.loop import run_moves
+
+    for x0, target in ((0.2, 0.7), (0.7, 0.25)):
+        for calibration, bound in ((cal, lambda e: e <= 5e-3), (replace(cal, cylinders={}), lambda e: e > 15e-3)):
+            plant = Plant(list(worn_face[1]), supply_pressure=18e6, x0=x0, seed=3)
+            plant.run([Step(0, 0.5)])
+            ctl = PressureBased(calibration, 0.9, pipe="DN20", cylinders=list("ABC"))
+            errors = [abs(r.error) for r in run_moves(plant, ctl, np.full(3, target), rest=1.0)]
+            assert all(bound(e) for e in errors), (x0, target, errors)
     # the estimate of the face takes each cylinder's own k, and says so
     code = main(["estimate", paths[0], "--calibration", str(tmp_path / "cyl.toml"), "--pipe", "DN20",
                  "-o", str(tmp_path / "est.parquet")])

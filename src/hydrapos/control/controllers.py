@@ -185,13 +185,16 @@ class PressureBased(_CutOff):
     calibration), off when it plus speed × the identified off delay reaches the target.
     ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed);
     ``run_on_per_load`` [s/N] is how the run-on changes with that load (a sensor log's), by
-    default the calibration's stop delays' change with it."""
+    default the calibration's stop delays' change with it. ``cylinders``: the names of a face's
+    cylinders (``n`` of them), each estimated with its own k where the calibration has one."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
-                 observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None, **kw):
-        n = kw.get("n", 1)
+                 observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None,
+                 cylinders=None, **kw):
+        n = kw.setdefault("n", 1 if cylinders is None else len(cylinders))
         settings = EstimatorSettings(observe_load=observe_load)
-        self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, settings=settings)
+        self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, cylinders=cylinders,
+                                                          settings=settings)
         st = self.estimator.settings
         super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
         # s/N, extending and retracting: given (from sensor logs at two loads), else the stop delays'

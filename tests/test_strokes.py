@@ -178,10 +178,16 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     from hydrapos.estimation import StrokeEstimator
 
     paths, (good, worn, _) = worn_face
-    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "--per-cylinder", "-o", str(tmp_path / "cyl.toml")])
+    code = main(["calibrate", "logs", *paths, "--pipe", "DN20", "--self", "--per-cylinder", "-o", str(tmp_path / "cyl.toml"),
+                 "--report", str(tmp_path / "report")])
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "k per cylinder against the face's" in out
+    assert {f.name for f in (tmp_path / "report").iterdir()} == {"cylinder_factors.csv", "cylinder_factors.png"}
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "report" / "cylinder_factors.csv")
+    assert list(table["cylinder"]) == list("AABBCC") and list(table["direction"]) == ["extend", "retract"] * 3
     cal = Calibration.load(tmp_path / "cyl.toml")
     assert len(cal.cylinders) == 6 and all(v.n_strokes == 2 for v in cal.cylinders.values())
     for d in ("extend", "retract"):
@@ -221,10 +227,30 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     assert "B: " in out and "(its own extend k x0.9" in out
 
 
+def test_per_cylinder_json_is_one_object_per_cylinder_and_direction(worn_face, capsys):
+    """One log of the face: one full stroke a direction per cylinder, so no scatter to judge a
+    factor by: its sigma is null (strict JSON, no NaN), and only JSON is on standard output."""
+    import json
+
+    code = main(["calibrate", "logs", worn_face[0][0], "--pipe", "DN20", "--self", "--per-cylinder", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+
+    def no_nan(name):
+        raise AssertionError(f"{name} in the JSON")
+
+    rows = json.loads(out, parse_constant=no_nan)
+    assert [(r["cylinder"], r["direction"]) for r in rows] == [(c, d) for c in "ABC" for d in ("extend", "retract")]
+    assert all(r["n_strokes"] == 1 and r["k_factor_sigma"] is None for r in rows)
+    assert rows[2]["k_factor"] < 0.95 * rows[0]["k_factor"]  # B's fouled valve (0.898 of A's flow: the test above)
+
+
 def test_per_cylinder_calibration_needs_a_face_s_logs(runs, worn_face, tmp_path, capsys):
     log = str(runs[0].to_parquet(tmp_path / "one.parquet"))
     for args, says in (([log, "--self", "--per-cylinder"], f"{log}: no cylinder column"),
-                       ([worn_face[0][0], "--per-cylinder"], "--per-cylinder goes with --self")):
+                       ([worn_face[0][0], "--per-cylinder"], "--per-cylinder goes with --self"),
+                       ([worn_face[0][0], "--self", "--report", str(tmp_path)], "--report goes with --self --per-cylinder"),
+                       ([worn_face[0][0], "--self", "--json"], "--json with --self goes with --per-cylinder")):
         code = main(["calibrate", "logs", *args, "--pipe", "DN20"])
         _, err = capsys.readouterr()
         assert code != 0 and says in err and len(err.strip().splitlines()) == 1, err

@@ -271,9 +271,12 @@ def calibrate_drops(file, as_json):
 @click.option("--per-cylinder", "per_cylinder", is_flag=True,
               help="With --self, on a face's logs (a cylinder column): also each cylinder's own k from its own "
                    "full strokes (F the face's), for valves that age apart; the estimator takes them by name.")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="With --per-cylinder: write each cylinder's k against the face's as CSV and a figure here.")
 @circuit_options
-@click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (not with --self).")
-def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, preset, params_file, as_json):
+@click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (without --self); with "
+              "--per-cylinder, one object per cylinder and direction instead of the fits' lines.")
+def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, report_dir, preset, params_file, as_json):
     """Calibrate from bench or field LOGS: with a displacement sensor, from the steady part
     of each stroke (Eq. 31); with --self, from full strokes, whose volume is known.
 
@@ -289,6 +292,11 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, pres
         raise click.UsageError("--delays-from goes with --self")
     if per_cylinder and not self_cal:
         raise click.UsageError("--per-cylinder goes with --self")
+    if report_dir and not per_cylinder:
+        raise click.UsageError("--report goes with --self --per-cylinder")
+    if as_json and self_cal and not per_cylinder:
+        raise click.UsageError("--json with --self goes with --per-cylinder (the per-cylinder table)")
+    echo = (lambda text: None) if as_json else click.echo  # JSON alone on standard output
     data = [lg for p in logs for lg in read_logs(p)]
     if per_cylinder:
         need_cylinders([lg.name for lg in data if lg.cylinder is None])
@@ -303,34 +311,42 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, pres
                 raise CalibrationError(f"{delays_from}: no valve delays in it (hydrapos calibrate delays makes them)")
         cal, strokes = self_calibrate(data, circuit, pipe, closures=False, delays=delays)
         for st in strokes:
-            click.echo(f"  full {st.direction:8s} stroke in {st.log}: {len(st.dt) / data[0].sample_rate:.2f} s of flow")
+            echo(f"  full {st.direction:8s} stroke in {st.log}: {len(st.dt) / data[0].sample_rate:.2f} s of flow")
         for m in cal.models.values():
             sig = f" +/- {m.force_sigma / 1e3:.2f}" if m.force_sigma else " (assumed)"
-            click.echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
-                       f"F = {m.force / 1e3:.2f}{sig} kN")
+            echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
+                 f"F = {m.force / 1e3:.2f}{sig} kN")
         source = " full strokes:"  # what the supply relation was fitted on
         if delays is None:  # the circuit's, its valve matched to the logs (the closures cannot pin them)
             from hydrapos.calibration.valve import with_circuit_delays
 
             cal, said = with_circuit_delays(cal, data, circuit, pipe)
-            click.echo(said)
+            echo(said)
         try:
             cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe, keep_delays=True)
-            click.echo(describe_closures(closure_fit, pipe))
+            echo(describe_closures(closure_fit, pipe))
             source = " moves (their steady parts):"
         except CalibrationError as e:
-            click.echo(f"no refit on closures ({e}): the full strokes' fit stands")
+            echo(f"no refit on closures ({e}): the full strokes' fit stands")
         if cal.supply is not None:
             from hydrapos.calibration.supply import describe_supply
 
-            click.echo(describe_supply(cal.supply).replace(" moves:", source))
+            echo(describe_supply(cal.supply).replace(" moves:", source))
         if per_cylinder:
             from dataclasses import replace
 
-            from hydrapos.calibration.strokes import cylinder_factors, describe_factors
+            from hydrapos.calibration.strokes import (cylinder_factors, describe_factors, factor_rows,
+                                                     write_factor_report)
 
             cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
-            click.echo(describe_factors(cal.cylinders, [lg.cylinder for lg in data]))
+            rows = factor_rows(cal.cylinders, [lg.cylinder for lg in data])
+            echo(describe_factors(rows))
+            if report_dir:
+                written = write_factor_report(rows, report_dir)
+                echo(f"per-cylinder table and figure written to {', '.join(map(str, written))}")
+            if as_json:  # JSON has no NaN: null where a cylinder has no factor or no scatter to judge it by
+                click.echo(json.dumps([{k: None if isinstance(v, float) and not np.isfinite(v) else v
+                                        for k, v in r.items()} for r in rows], indent=2))
     else:
         fit = calibrate_points(points_from_logs(data, circuit, pipe), circuit)
         cal = fit.calibration

@@ -318,20 +318,61 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
     return out
 
 
-def describe_factors(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[str]) -> str:
-    """The per-cylinder table: each of ``cylinders`` (in the order given, once) and direction,
-    its k against the face's ± its standard error (strokes), or the face's where it had no full
-    stroke."""
-    lines = ["k per cylinder against the face's (from its own full strokes; F the face's):",
-             f"  {'cylinder':12s} {'extend':24s} retract"]
+def factor_rows(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[str]) -> list[dict]:
+    """One record per cylinder (each of ``cylinders`` once, in the order given) and direction:
+    ``cylinder``, ``direction``, ``k_factor``, ``k_factor_sigma``, ``n_strokes`` (no factor, no
+    stroke: NaN and 0, the face's k)."""
+    rows = []
     for c in dict.fromkeys(cylinders):
-        cells = []
         for d in ("extend", "retract"):
             own = next((v for (name, _, dd), v in factors.items() if name == c and dd == d), None)
-            if own is None:
+            rows.append({"cylinder": c, "direction": d, "k_factor": own.factor if own else float("nan"),
+                         "k_factor_sigma": own.sigma if own else float("nan"), "n_strokes": own.n_strokes if own else 0})
+    return rows
+
+
+def describe_factors(rows: list[dict]) -> str:
+    """The per-cylinder table of :func:`factor_rows`: each cylinder's k against the face's ± its
+    standard error (strokes) per direction, or the face's where it had no full stroke."""
+    lines = ["k per cylinder against the face's (from its own full strokes; F the face's):",
+             f"  {'cylinder':12s} {'extend':24s} retract"]
+    for i in range(0, len(rows), 2):
+        cells = []
+        for r in rows[i:i + 2]:
+            if not r["n_strokes"]:
                 cells.append("the face's (no full stroke)")
             else:
-                sig = f" +/- {own.sigma:.3f}" if np.isfinite(own.sigma) else ""
-                cells.append(f"{own.factor:.3f}{sig} ({own.n_strokes})")
-        lines.append(f"  {c:12s} {cells[0]:24s} {cells[1]}")
+                sig = f" +/- {r['k_factor_sigma']:.3f}" if np.isfinite(r["k_factor_sigma"]) else ""
+                cells.append(f"{r['k_factor']:.3f}{sig} ({r['n_strokes']})")
+        lines.append(f"  {rows[i]['cylinder']:12s} {cells[0]:24s} {cells[1]}")
     return "\n".join(lines)
+
+
+def write_factor_report(rows: list[dict], out) -> list:
+    """The per-cylinder table as CSV and a figure of each cylinder's k against the face's, with
+    its standard error, in the folder ``out``: a valve that fouls shows as a falling bar."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    from hydrapos.report.figures import pyplot, save
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = pd.DataFrame(rows)
+    csv = out / "cylinder_factors.csv"
+    table.to_csv(csv, index=False, float_format="%.5f")
+    names = list(dict.fromkeys(table["cylinder"]))
+    fig, ax = pyplot().subplots(figsize=(max(6.0, 0.12 * len(names) + 2), 4))
+    for shift, (d, sub) in zip((-0.18, 0.18), table.groupby("direction", sort=False)):
+        ax.errorbar(np.arange(len(sub)) + shift, sub["k_factor"], yerr=np.nan_to_num(sub["k_factor_sigma"]), fmt="o",
+                    ms=3, capsize=2, label=d)
+    ax.axhline(1.0, color="k", lw=0.8)
+    step = max(1, len(names) // 40)
+    ax.set_xticks(range(0, len(names), step), names[::step], rotation=90 if len(names) > 12 else 0, fontsize=7)
+    ax.set_xlabel("cylinder")
+    ax.set_ylabel("k against the face's [-]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("each cylinder's flow coefficient from its own full strokes")
+    return [csv, save(fig, out / "cylinder_factors.png")]

@@ -14,7 +14,7 @@ than Q², so a circuit with long hoses sits a little above n = 1/2.
 from __future__ import annotations
 
 import datetime as _dt
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -112,8 +112,6 @@ class Calibration:
         own = self.cylinders.get((cylinder, pipe, direction)) if cylinder is not None else None
         if own is None:
             return model
-        from dataclasses import replace
-
         sigma = np.hypot(model.k_sigma * own.factor, model.k * np.nan_to_num(own.sigma))
         return replace(model, k=model.k * own.factor, k_sigma=float(sigma))
 

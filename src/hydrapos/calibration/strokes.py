@@ -293,10 +293,11 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
     logs (every stroke's ``cylinder`` set) and the face's calibration ``cal``.
 
     Per stroke, with the face's F and exponent, k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt
-    (V = stroke × A_in, as :func:`self_calibrate`'s); a cylinder's factor is the mean of its k_s over the mean of every
-    stroke's (the face's fit has the same strokes behind it). Its standard error is the pooled
-    scatter of the strokes about their cylinder's mean (over the cylinders with two or more)
-    over √(its strokes). Keyed (cylinder, pipe, direction), as :attr:`Calibration.cylinders`.
+    (V = stroke × A_in, as in :func:`self_calibrate`); a cylinder's factor is the mean of its
+    k_s over the mean of every stroke's (the face's fit has the same strokes behind it). Its
+    standard error is the pooled scatter of the strokes about their cylinder's mean (over the
+    cylinders with two or more) over √(its strokes). Keyed (cylinder, pipe, direction), as
+    :attr:`Calibration.cylinders`.
     """
     need_cylinders([s.log for s in strokes if s.cylinder is None])
     out = {}

@@ -2,16 +2,13 @@
 
     python benchmarks/face.py [--json FILE] [--cylinders N] [--seed S]
 
-A face of N cylinders (default 24) of the paper-dn20 preset whose valves have aged apart: each
-valve's port coefficient (both sections, P->C and C->T) times a factor drawn log-normal (sigma
-10 %), and each cylinder's friction (static and Coulomb) times one drawn uniform in 0.7-1.3
-(seals worn apart: what the per-cylinder k assumes does not age, to see what it costs). Each
-cylinder is a circuit of its own (its own supply at the set pressure; a face's shared main line
-and its neighbours' moves are not in the simulation). Calibrated without a displacement sensor
-from two logs of the face (12 and 24 MPa, each cylinder extending, retracting and extending to
-its stops), the way ``hydrapos calibrate logs --self`` and ``--self --per-cylinder`` do; then
-estimated on three runs none of it saw (9, 18, 30 MPa, other seeds, partial moves between full
-ones). Prints:
+A face of N cylinders (default 24) whose valves have aged apart, as ``hydrapos experiment
+aged-face`` makes it (``hydrapos.experiments.face``: each valve's port coefficient times a
+log-normal draw, sigma 10 %, each cylinder's friction times 0.7-1.3, each cylinder its own
+circuit and supply). Calibrated without a displacement sensor from two logs of the face (12 and
+24 MPa, each cylinder extending, retracting and extending to its stops), the way ``hydrapos
+calibrate logs --self`` and ``--self --per-cylinder`` do; then estimated on three runs none of it
+saw (9, 18, 30 MPa, other seeds, partial moves between full ones). Prints:
 
 - each cylinder's k found against the face's, beside the truth: the steady model's flow of that
   cylinder's circuit over the preset's (Eqs. 1-14), both over their face means;
@@ -43,16 +40,12 @@ from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.estimation import StrokeEstimator
-from hydrapos.params import load_preset
+from hydrapos.experiments.face import (CAL_RUNS, CALIBRATE, CYLINDERS, SEED, UNSEEN, UNSEEN_RUNS, aged_face,
+                                      flow_ratios)
+from hydrapos.experiments.face import names as cylinder_names
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
-CALIBRATE = [Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
-             Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 0.5)]
-UNSEEN = [Step(0, 1.0), Step(1, 20.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0), Step(-1, 30.0, True),
-          Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
-CAL_RUNS = ((12e6, 1), (24e6, 2))
-UNSEEN_RUNS = ((9e6, 11), (18e6, 12), (30e6, 13))
 MOVES = ((0.2, 0.7), (0.7, 0.25))  # m: (start, target) of the closed loop's extension and retraction
 CONTROL_MPA = (9.0, 18.0, 30.0)
 
@@ -66,29 +59,15 @@ def quantiles(values) -> list[float]:
     return [float(np.median(v)), float(np.percentile(v, 95)), float(v.max())]
 
 
-def aged_face(n: int, seed: int):
-    """The face's circuits and their draws: valve factors (log-normal, sigma 0.1) and friction
-    factors (uniform 0.7-1.3)."""
-    base = load_preset("paper-dn20")
-    rng = np.random.default_rng(seed)
-    valve = np.exp(rng.normal(0.0, 0.1, n))
-    friction = rng.uniform(0.7, 1.3, n)
-    circuits = [replace(base, valve=replace(base.valve, k=base.valve.k * v),
-                        load=replace(base.load, static_friction=base.load.static_friction * f,
-                                     coulomb_friction=base.load.coulomb_friction * f))
-                for v, f in zip(valve, friction)]
-    return base, circuits, valve, friction
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
-    ap.add_argument("--cylinders", type=int, default=24, help="cylinders of the face (default 24)")
-    ap.add_argument("--seed", type=int, default=2026, help="seed of the face's draws (default 2026)")
+    ap.add_argument("--cylinders", type=int, default=CYLINDERS, help=f"cylinders of the face (default {CYLINDERS})")
+    ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the face's draws (default {SEED})")
     ap.add_argument("--no-control", action="store_true", help="leave the closed loop out")
     args = ap.parse_args(argv)
     base, circuits, valve, friction = aged_face(args.cylinders, args.seed)
-    names = [f"{i + 1:03d}" for i in range(args.cylinders)]
+    names = cylinder_names(args.cylinders)
     t0 = time.perf_counter()
     logs = [replace(r.as_log(f"face-{p / 1e6:.0f}MPa", displacement=False), cylinder=c)
             for p, seed in CAL_RUNS for c, r in zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
@@ -102,8 +81,7 @@ def main(argv=None):
 
     figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}, "errors_mm": {}}
     for d in ("extend", "retract"):
-        truth = np.array([np.mean([solve(c, d, p, 0.05e6).flow / solve(base, d, p, 0.05e6).flow for p, _ in CAL_RUNS])
-                          for c in circuits])
+        truth = flow_ratios(base, circuits, d)
         found = np.array([cal.cylinders[(c, "DN20", d)].factor for c in names])
         miss = found / found.mean() / (truth / truth.mean()) - 1.0
         print(f"  {d:8s} k against the face's: truth {truth.min() / truth.mean():.3f}-{truth.max() / truth.mean():.3f}, "

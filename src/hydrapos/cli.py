@@ -196,7 +196,8 @@ def simulate(scenario, output, plot, no_truth):
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), help="Folder for data and figures.")
 @click.option("--list", "list_only", is_flag=True, help="List the experiments.")
 def experiment(name, out_dir, list_only):
-    """Run one of the paper's studies (NAME) into a folder: Parquet data and PNG figures."""
+    """Run one of the paper's studies (NAME) into a folder: Parquet data and PNG figures; or
+    `aged-face`, a face whose valves aged apart, to calibrate per cylinder."""
     from hydrapos.experiments import EXPERIMENTS, run_experiment
 
     if list_only or name is None:

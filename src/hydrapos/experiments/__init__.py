@@ -1,4 +1,4 @@
-"""The paper's studies as named, reproducible experiments (``hydrapos experiment NAME``)."""
+"""The paper's studies, and a face that aged, as named, reproducible experiments (``hydrapos experiment NAME``)."""
 
 from hydrapos.experiments.paper import EXPERIMENTS, run_experiment
 

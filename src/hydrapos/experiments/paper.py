@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hydrapos.experiments.face import aged_face_experiment
 from hydrapos.params import Circuit, load_preset
 from hydrapos.physics.operating_point import solve
 from hydrapos.report.figures import pyplot, save
@@ -287,6 +288,8 @@ EXPERIMENTS: dict[str, tuple[Callable[[Path], list[Path]], str]] = {
     "paper-fig7": (paper_fig7, "supply flow ramp 0-500 L/min in 25 s, DN10 and DN20: sqrt(component drop) vs flow"),
     "paper-fig8": (paper_fig8, "the same ramp for connecting pipelines DN10 to DN40"),
     "bench-sweep": (bench_sweep, "full strokes at 5-30 MPa, DN10 and DN20: 2 kHz logs and operating points"),
+    "aged-face": (aged_face_experiment, "24 DN20 cylinders whose valves aged apart: face logs to calibrate per "
+                                        "cylinder from, unseen runs, the valves' truth"),
 }
 
 

@@ -1,0 +1,109 @@
+"""A face whose valves aged apart: logs to calibrate per cylinder from, and runs it never saw.
+
+Each cylinder is the paper-dn20 preset with its valve's port coefficient (both sections, P->C
+and C->T) times a factor drawn log-normal (σ 10 %) and its friction (static and Coulomb) times
+one drawn uniform in 0.7-1.3 (seals worn apart: what the per-cylinder k assumes does not age).
+Assumed: each cylinder is a circuit of its own with its own supply at the set pressure (a face's
+shared main line, its drop along the face and the neighbours' moves are not simulated).
+
+``hydrapos experiment aged-face --out DIR`` writes the face's logs as a face's logger would (one
+file per supply pressure, the cylinders' rows interleaved with a ``cylinder`` column, no
+displacement sensor, the simulator's truth as ``true_*`` columns), and ``valves.csv``: each
+cylinder's draws and the truth to judge a calibration by, the steady model's flow of its circuit
+over the preset's (Eqs. 1-14). ``benchmarks/face.py`` measures what the calibration per cylinder
+makes of them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from hydrapos.params import Circuit, load_preset
+from hydrapos.physics.operating_point import solve
+from hydrapos.sim.plant import Plant, Step
+from hydrapos.sim.result import SimResult
+
+#: the logs the face calibrates from: each cylinder extends, retracts and extends to its stops
+CALIBRATE = [Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
+             Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 0.5)]
+#: the runs it never sees: full moves with partial ones (and reversals of direction) between
+UNSEEN = [Step(0, 1.0), Step(1, 20.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0), Step(-1, 30.0, True),
+          Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
+CAL_RUNS = ((12e6, 1), (24e6, 2))  # (supply pressure [Pa], seed)
+UNSEEN_RUNS = ((9e6, 11), (18e6, 12), (30e6, 13))
+CYLINDERS = 24
+SEED = 2026
+
+
+def aged_face(n: int = CYLINDERS, seed: int = SEED) -> tuple[Circuit, list[Circuit], np.ndarray, np.ndarray]:
+    """The preset, the face's n circuits, and their draws: valve factors (log-normal, σ 0.1) and
+    friction factors (uniform 0.7-1.3)."""
+    base = load_preset("paper-dn20")
+    rng = np.random.default_rng(seed)
+    valve = np.exp(rng.normal(0.0, 0.1, n))
+    friction = rng.uniform(0.7, 1.3, n)
+    circuits = [replace(base, valve=replace(base.valve, k=base.valve.k * v),
+                        load=replace(base.load, static_friction=base.load.static_friction * f,
+                                     coulomb_friction=base.load.coulomb_friction * f))
+                for v, f in zip(valve, friction)]
+    return base, circuits, valve, friction
+
+
+def names(n: int) -> list[str]:
+    """The cylinders' names along the face: 001, 002, ..."""
+    return [f"{i + 1:03d}" for i in range(n)]
+
+
+def flow_ratios(base: Circuit, circuits: list[Circuit], direction: str, pressures=tuple(p for p, _ in CAL_RUNS)) -> np.ndarray:
+    """Each circuit's steady flow over the preset's at the given supply pressures (mean), the
+    return at 0.05 MPa: what a cylinder's k against the preset's is."""
+    return np.array([np.mean([solve(c, direction, p, 0.05e6).flow / solve(base, direction, p, 0.05e6).flow
+                              for p in pressures]) for c in circuits])
+
+
+def run_face(circuits: list[Circuit], supply_pressure: float, seed: int, schedule) -> list[SimResult]:
+    """Every cylinder of the face through ``schedule`` at one supply pressure, each named."""
+    runs = Plant(circuits, supply_pressure=supply_pressure, seed=seed).run(schedule, metadata={"experiment": "aged-face"})
+    for name, r in zip(names(len(circuits)), runs):
+        r.metadata["cylinder"] = name
+    return runs
+
+
+def write_face_log(runs: list[SimResult], path: Path) -> Path:
+    """One face's log: every cylinder's rows, interleaved in time as a logger writes them, with
+    the ``cylinder`` column; no displacement channel (a face's cylinders have none)."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    frame = pd.concat([r.to_dataframe().drop(columns="x_mm") for r in runs])
+    frame = frame.sort_values("time_s", kind="stable")
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    meta = {"experiment": "aged-face", "sample_rate_hz": runs[0].metadata["sample_rate_hz"],
+            "supply_pressure_mpa": float(runs[0].metadata["supply_pressure_mpa"])}
+    pq.write_table(table.replace_schema_metadata({**(table.schema.metadata or {}), b"hydrapos": json.dumps(meta).encode()}),
+                   path)
+    return path
+
+
+def aged_face_experiment(out: Path) -> list[Path]:
+    """The experiment: the face's logs and its valves' truth (module docstring)."""
+    import pandas as pd
+
+    base, circuits, valve, friction = aged_face()
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    paths = []
+    for kind, runs, schedule in (("face", CAL_RUNS, CALIBRATE), ("unseen", UNSEEN_RUNS, UNSEEN)):
+        for p, seed in runs:
+            paths.append(write_face_log(run_face(circuits, p, seed, schedule), logs / f"{kind}-{p / 1e6:g}MPa.parquet"))
+    table = pd.DataFrame({"cylinder": names(len(circuits)), "valve_k_factor": valve, "friction_factor": friction,
+                          "flow_ratio_extend": flow_ratios(base, circuits, "extend"),
+                          "flow_ratio_retract": flow_ratios(base, circuits, "retract")})
+    csv = out / "valves.csv"
+    table.to_csv(csv, index=False, float_format="%.5f")
+    return [csv] + paths

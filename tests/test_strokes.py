@@ -5,6 +5,8 @@ import re
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hydrapos.calibration.model import CalibrationError
 from hydrapos.calibration.strokes import full_strokes, points_from_logs, self_calibrate
@@ -225,6 +227,33 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "B: " in out and "(its own extend k x0.9" in out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.7, 1.4), min_size=2, max_size=6), st.lists(st.floats(6e6, 30e6), min_size=1, max_size=3),
+       st.floats(0.0, 20e3))
+def test_cylinder_factors_recover_the_flow_coefficients_strokes_were_made_with(factors, pressures, force):
+    """Full strokes made by hand: cylinder c at supply p (its own pressures) fills V = stroke x
+    A_in at the flow k_c * sqrt(A_in p - A_out p_out - F), so it flows for V / that flow (rounded
+    to whole 0.5 ms samples). Its factor against the face's is then k_c over the mean of the strokes' k, to
+    the rounding of the samples (< 1e-4 of a stroke of more than 3 s)."""
+    from hydrapos.calibration.model import Calibration, FlowModel
+    from hydrapos.calibration.strokes import FullStroke, cylinder_factors
+
+    a_in, a_out, volume, k, p_out, dt = 0.0254, 0.0141, 0.0254 * 0.9, 5e-6, 0.2e6, 5e-4
+    cal = Calibration({("DN20", d): FlowModel("DN20", d, "orifice", a_in, a_out, k, force, 0.5)
+                       for d in ("extend", "retract")})
+    strokes, made = [], []
+    for c, f in enumerate(factors):
+        for p in np.array(pressures) + c * 1e6:  # each cylinder at pressures of its own: F does not cancel
+            n = int(round(volume / (k * f * np.sqrt(a_in * p - a_out * p_out - force)) / dt))
+            strokes.append(FullStroke("hand", "extend", str(c), 0, n, np.full(n, p), np.full(n, p_out), np.full(n, dt), p))
+            made.append(f)
+    found = cylinder_factors(strokes, cal, "DN20")
+    assert set(found) == {(str(c), "DN20", "extend") for c in range(len(factors))}  # no retraction: none made
+    for c, f in enumerate(factors):
+        own = found[(str(c), "DN20", "extend")]
+        assert own.factor == pytest.approx(f / np.mean(made), rel=1e-4) and own.n_strokes == len(pressures)
 
 
 def test_per_cylinder_json_is_one_object_per_cylinder_and_direction(worn_face, capsys):

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.calibration.strokes import cylinder_factors, self_calibrate
+from hydrapos.calibration.strokes import self_calibrate
 from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
@@ -66,18 +66,19 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the face's draws (default {SEED})")
     ap.add_argument("--no-control", action="store_true", help="leave the closed loop out")
     args = ap.parse_args(argv)
-    base, circuits, valve, friction = aged_face(args.cylinders, args.seed)
+    base, circuits, draws = aged_face(args.cylinders, args.seed)
     names = cylinder_names(args.cylinders)
     t0 = time.perf_counter()
     logs = [replace(r.as_log(f"face-{p / 1e6:.0f}MPa", displacement=False), cylinder=c)
             for p, seed in CAL_RUNS for c, r in zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
     t_sim = time.perf_counter() - t0
-    cal, strokes = self_calibrate(logs, base, "DN20")
-    cal = replace(cal, cylinders=cylinder_factors(strokes, cal, "DN20"))
+    cal, strokes = self_calibrate(logs, base, "DN20", per_cylinder=True)
     t_cal = time.perf_counter() - t0 - t_sim
-    print(f"{args.cylinders} cylinders (valves' k x {valve.min():.2f}-{valve.max():.2f}, friction x "
-          f"{friction.min():.2f}-{friction.max():.2f}, seed {args.seed}); calibration logs simulated in {t_sim:.1f} s, "
+    ranges = ", ".join(f"{k} x {v.min():.2f}-{v.max():.2f}" for k, v in draws.items())
+    print(f"{args.cylinders} cylinders ({ranges}; seed {args.seed}); calibration logs simulated in {t_sim:.1f} s, "
           f"self-calibrated per cylinder in {t_cal:.1f} s ({len(strokes)} full strokes)")
+    calibrations = {"face": replace(cal, cylinders={}, cylinder_valves={}), "own k": replace(cal, cylinder_valves={}),
+                    "own k and valve": cal}
 
     figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}, "errors_mm": {}}
     for d in ("extend", "retract"):
@@ -88,13 +89,19 @@ def main(argv=None):
               f"found within {100 * np.sqrt(np.mean(miss ** 2)):.2f} % rms, {100 * np.max(np.abs(miss)):.2f} % worst")
         figures["factors"][d] = {"rms_miss_pct": 100 * float(np.sqrt(np.mean(miss ** 2))),
                                  "max_miss_pct": 100 * float(np.max(np.abs(miss)))}
+    response = np.array([c.valve.dead_time + c.valve.opening_time for c in circuits])
+    dips = np.array([cal.cylinder_valves[c]["opening_dip"] if c in cal.cylinder_valves else np.nan for c in names])
+    fit = np.polyfit(response, dips, 1)
+    print(f"  valves' response {1e3 * response.min():.0f}-{1e3 * response.max():.0f} ms: their opening dips "
+          f"{1e3 * np.nanmin(dips):.1f}-{1e3 * np.nanmax(dips):.1f} ms, a line in the response within "
+          f"{1e3 * np.nanmax(np.abs(np.polyval(fit, response) - dips)):.1f} ms")
 
-    worst = {"face": np.zeros((len(UNSEEN_RUNS), args.cylinders)), "per cylinder": np.zeros((len(UNSEEN_RUNS), args.cylinders))}
+    worst = {label: np.zeros((len(UNSEEN_RUNS), args.cylinders)) for label in calibrations}
     for i, (p, seed) in enumerate(UNSEEN_RUNS):
         for j, (c, r) in enumerate(zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
             log = r.as_log("unseen", displacement=False)
-            for label, cyl in (("face", None), ("per cylinder", [c])):
-                est = StrokeEstimator.from_calibration(cal, base.cylinder.stroke, pipe="DN20", cylinders=cyl)
+            for label, calibration in calibrations.items():
+                est = StrokeEstimator.from_calibration(calibration, base.cylinder.stroke, pipe="DN20", cylinders=[c])
                 x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
                 worst[label][i, j] = 1e3 * np.max(np.abs(x - r.true["x"]))
     bands = {"5-10 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p < 10e6],
@@ -103,32 +110,30 @@ def main(argv=None):
     for label, w in worst.items():
         cells = []
         for band, rows in bands.items():
-            per = w[rows].max(axis=0)
-            q = [float(np.median(per)), float(np.percentile(per, 95)), float(per.max())]
+            q = quantiles(w[rows].max(axis=0))
             cells.append(f"{band} {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f}")
             figures["errors_mm"].setdefault(label, {})[band] = dict(zip(("median", "p95", "max"), q))
-        print(f"    {label:13s} " + ";  ".join(cells))
-    per = worst["per cylinder"].max(axis=0)
+        print(f"    {label:16s} " + ";  ".join(cells))
+    per = worst["own k and valve"].max(axis=0)
     j = int(np.argmax(per))
-    print(f"  the worst cylinder with its own k: {names[j]} (valve k x {valve[j]:.2f}, friction x {friction[j]:.2f}), "
-          f"{per[j]:.1f} mm; its worst with the face's {worst['face'][:, j].max():.1f} mm")
-    figures["per_cylinder"] = {"valve_factor": valve.tolist(), "friction_factor": friction.tolist(),
+    print(f"  the worst cylinder with its own k and valve: {names[j]} ("
+          + ", ".join(f"{k} x {v[j]:.2f}" for k, v in draws.items())
+          + f"), {per[j]:.1f} mm; its worst with the face's {worst['face'][:, j].max():.1f} mm")
+    figures["per_cylinder"] = {**{f"{k}_factor": v.tolist() for k, v in draws.items()},
                                **{f"worst_mm_{label.replace(' ', '_')}": w.max(axis=0).tolist() for label, w in worst.items()}}
     if not args.no_control:
-        figures["control_mm"] = closed_loop(base, circuits, names, cal)
+        figures["control_mm"] = closed_loop(base, circuits, names, calibrations)
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2))
 
 
-def closed_loop(base, circuits, names, cal) -> dict:
+def closed_loop(base, circuits, names, calibrations) -> dict:
     """Every cylinder's final error [mm] in closed loop per strategy, as median / p95 / worst per band."""
     stroke, n = base.cylinder.stroke, len(circuits)
     speeds = [abs(float(solve(base, d, REFERENCE_MPA * 1e6, 0.05e6).speed)) for d in ("extend", "retract")]
-    strategies = {
-        "time-based": lambda: TimeBased(stroke, *speeds, n=n),
-        "pressure, face's k": lambda: PressureBased(replace(cal, cylinders={}), stroke, pipe="DN20", n=n),
-        "pressure, own k": lambda: PressureBased(cal, stroke, pipe="DN20", cylinders=names),
-    }
+    strategies = {"time-based": lambda: TimeBased(stroke, *speeds, n=n)}
+    for label, calibration in calibrations.items():
+        strategies[f"pressure, {label}"] = (lambda c=calibration: PressureBased(c, stroke, pipe="DN20", cylinders=names))
     errors = {label: {"5-10 MPa": [], "10-31.5 MPa": []} for label in strategies}
     t0 = time.perf_counter()
     for i, p in enumerate(CONTROL_MPA):
@@ -143,7 +148,7 @@ def closed_loop(base, circuits, names, cal) -> dict:
     out = {}
     for label, per_band in errors.items():
         out[label] = {b: dict(zip(("median", "p95", "max"), quantiles(v))) for b, v in per_band.items()}
-        print(f"    {label:20s} " + ";  ".join(f"{b} " + " / ".join(f"{q:.1f}" for q in quantiles(v))
+        print(f"    {label:26s} " + ";  ".join(f"{b} " + " / ".join(f"{q:.1f}" for q in quantiles(v))
                                               for b, v in per_band.items()))
     return out
 

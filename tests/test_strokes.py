@@ -256,6 +256,38 @@ def test_cylinder_factors_recover_the_flow_coefficients_strokes_were_made_with(f
         assert own.factor == pytest.approx(f / np.mean(made), rel=1e-4) and own.n_strokes == len(pressures)
 
 
+def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
+    """Three cylinders whose valves open in 50, 100 and 150 ms (dead time and travel scaled
+    together), self-calibrated as a face per cylinder: each valve's delays, read off the
+    circuit's at its own opening dip, come within 12 ms of those the circuit with that very
+    valve gives (measured: 10.2 ms at most, A's retraction start; the rest within 6), and the
+    slow valve's cylinder, on a run none of it saw at 30 MPa, within 11 mm with them (measured
+    9.8) where the face's delays (its valve matched to the median dip) leave 15.8."""
+    from dataclasses import replace
+
+    from hydrapos.calibration.valve import circuit_delays, with_valve_response
+    from hydrapos.estimation import StrokeEstimator
+    from hydrapos.experiments.face import CAL_RUNS, CALIBRATE, UNSEEN
+
+    circuits = [with_valve_response(dn20, r) for r in (0.05, 0.1, 0.15)]
+    logs = [replace(r.as_log(f"face-{p / 1e6:g}MPa", displacement=False), cylinder=c) for p, seed in CAL_RUNS
+            for c, r in zip("ABC", Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
+    cal, _ = self_calibrate(logs, dn20, "DN20", per_cylinder=True)
+    assert list(cal.cylinder_valves) == list("ABC")
+    for c, circuit in zip("ABC", circuits):
+        truth = circuit_delays([], circuit, "DN20")[0]
+        for k in ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract"):
+            assert abs(cal.cylinder_valves[c][k] - truth[k]) <= 12e-3, (c, k)
+    r = Plant(circuits[2], supply_pressure=30e6, seed=13).run(UNSEEN)[0]
+    log = r.as_log("unseen", displacement=False)
+    errors = []
+    for calibration in (cal, replace(cal, cylinder_valves={})):
+        est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", cylinders=["C"])
+        x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
+        errors.append(np.max(np.abs(x - r.true["x"])))
+    assert errors[0] <= 11e-3 and errors[1] > errors[0] + 4e-3, errors
+
+
 def test_per_cylinder_json_is_one_object_per_cylinder_and_direction(worn_face, capsys):
     """One log of the face: one full stroke a direction per cylinder, so no scatter to judge a
     factor by: its sigma is null (strict JSON, no NaN), and only JSON is on standard output."""
@@ -290,13 +322,17 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
     from dataclasses import replace
 
     cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=False)
-    replace(cal, cylinders={("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}).save(tmp_path / "ok.toml")
-    assert Calibration.load(tmp_path / "ok.toml").cylinders == {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}
+    valves = {"A": {"opening_dip": 0.0367, "delay_on": 0.091, "delay_off_retract": 0.047, "delay_load_off": -1e-6}}
+    replace(cal, cylinders={("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}, cylinder_valves=valves).save(tmp_path / "ok.toml")
+    back = Calibration.load(tmp_path / "ok.toml")
+    assert back.cylinders == {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}
+    assert back.cylinder_valves.keys() == valves.keys() and back.cylinder_valves["A"] == pytest.approx(valves["A"])
     text = (tmp_path / "ok.toml").read_text()
     for old, new, says in (("k_factor = 0.95", "k_factor = -1.0", "cylinder[1]: k_factor -1 out of range"),
                            ('pipe = "DN20"\ndirection = "extend"\nk_factor', 'pipe = "DN10"\ndirection = "extend"\nk_factor',
                             "cylinder[1]: no extend model for pipe 'DN10'"),
-                           ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'")):
+                           ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'"),
+                           ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'")):
         assert old in text, old
         (tmp_path / "bad.toml").write_text(text.replace(old, new))
         with pytest.raises(CalibrationError, match=re.escape(says)):

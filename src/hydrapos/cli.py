@@ -318,10 +318,11 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
             echo(f"{m.pipe} {m.direction:8s} from {m.n_points} full strokes: k = {m.k:.4g} m3/s/sqrt(N), "
                  f"F = {m.force / 1e3:.2f}{sig} kN")
         source = " full strokes:"  # what the supply relation was fitted on
+        matched = None  # the circuit with its valve matched to the logs' opening dips
         if delays is None:  # the circuit's, its valve matched to the logs (the closures cannot pin them)
             from hydrapos.calibration.valve import with_circuit_delays
 
-            cal, said = with_circuit_delays(cal, data, circuit, pipe)
+            cal, said, matched = with_circuit_delays(cal, data, circuit, pipe)
             echo(said)
         try:
             cal, closure_fit = fit_closures(data, cal, circuit.cylinder.stroke, pipe, keep_delays=True)
@@ -333,14 +334,11 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
             from hydrapos.calibration.supply import describe_supply
 
             echo(describe_supply(cal.supply).replace(" moves:", source))
-        if per_cylinder:
-            from dataclasses import replace
+        if per_cylinder:  # each cylinder's k, and its valve's delays where they are the circuit's
+            from hydrapos.calibration.strokes import describe_factors, factor_rows, per_cylinder_calibration, write_factor_report
 
-            from hydrapos.calibration.strokes import (cylinder_factors, describe_factors, factor_rows,
-                                                     write_factor_report)
-
-            cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
-            rows = factor_rows(cal.cylinders, [lg.cylinder for lg in data])
+            cal = per_cylinder_calibration(cal, strokes, data, pipe, matched)
+            rows = factor_rows(cal.cylinders, [lg.cylinder for lg in data], cal.cylinder_valves if matched else None)
             echo(describe_factors(rows))
             if report_dir:
                 written = write_factor_report(rows, report_dir)
@@ -468,6 +466,8 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         lead = f"  {lg.cylinder}: {len(df)} samples" if len(logs) > 1 else f"{log}: {len(df)} samples -> {output}"
         own = [f"{d} k x{cal.cylinders[key].factor:.3f}" for d in ("extend", "retract")
                if (key := (lg.cylinder, cal.model(pipe, d).pipe, d)) in cal.cylinders]
+        if lg.cylinder in cal.cylinder_valves:
+            own.append(f"valve delays at its {1e3 * cal.cylinder_valves[lg.cylinder]['opening_dip']:.1f} ms dip")
         own = f" (its own {', '.join(own)})" if own else " (the face's k)" if cal.cylinders else ""
         click.echo(f"{lead}; final stroke {df['x_est_mm'].iloc[-1]:.1f} +/- {df['sigma_mm'].iloc[-1]:.1f} mm, "
                    f"{int(df['flag_stop_detected'].sum())} stops detected, {int(df['flag_bad_sample'].sum())} bad samples{own}")

@@ -94,6 +94,9 @@ class Calibration:
     #: (cylinder, pipe, direction) -> that cylinder's k against the model's, where a face was
     #: calibrated per cylinder (``calibrate logs --self --per-cylinder``)
     cylinders: dict[tuple[str, str, str], CylinderK] = field(default_factory=dict)
+    #: cylinder -> its valve's ``opening_dip`` [s] and the delays (EstimatorSettings fields, as
+    #: :attr:`delays`) read at it (``calibration.valve.cylinder_delays``)
+    cylinder_valves: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def model(self, pipe: str | None, direction: str, cylinder: str | None = None) -> FlowModel:
         """The model of a pipe layout and direction; with ``cylinder``, that cylinder's own
@@ -129,19 +132,7 @@ class Calibration:
             })
         meta = {"source": self.source, "created": self.created,
                 "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"}
-        for name, value in self.delays.items():
-            if name.startswith("delay_slope"):
-                meta[f"{name}_ms_per_mpa"] = value * 1e3 * 1e6
-            elif name.startswith("delay_load"):
-                meta[f"{name}_ms_per_kn"] = value * 1e3 * 1e3
-            elif name == "delay_pressure":
-                meta["delay_pressure_mpa"] = value / 1e6
-            elif name == "compression_modulus":
-                meta["compression_modulus_mpa"] = value / 1e6
-            elif name.startswith("compression_"):
-                meta[name] = value
-            else:
-                meta[f"{name}_ms"] = value * 1e3
+        meta.update(_delays_table(self.delays))
         doc = {"calibration": meta, "model": rows}
         if self.supply is not None:
             doc["supply"] = self.supply.to_table()
@@ -149,6 +140,10 @@ class Calibration:
             doc["cylinder"] = [{"cylinder": c, "pipe": p, "direction": d, "k_factor": own.factor,
                                 "k_factor_sigma": own.sigma, "n_strokes": own.n_strokes}
                                for (c, p, d), own in self.cylinders.items()]
+        if self.cylinder_valves:
+            doc["cylinder_valve"] = [{"cylinder": c, "opening_dip_ms": v["opening_dip"] * 1e3,
+                                      **_delays_table({k: x for k, x in v.items() if k != "opening_dip"})}
+                                     for c, v in self.cylinder_valves.items()]
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 
     @classmethod
@@ -177,22 +172,7 @@ class Calibration:
         if not models:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")
         meta = doc.get("calibration", {})
-        names = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
-        delays = {n: float(meta[f"{n}_ms"]) / 1e3 for n in (*names, "delay_on_undrained", "delay_on_retract_stop") if f"{n}_ms" in meta}
-        for n in names:
-            slope = n.replace("delay_", "delay_slope_")
-            if f"{slope}_ms_per_mpa" in meta:
-                delays[slope] = float(meta[f"{slope}_ms_per_mpa"]) / 1e9
-        for n in ("delay_load_off", "delay_load_off_retract"):
-            if f"{n}_ms_per_kn" in meta:
-                delays[n] = float(meta[f"{n}_ms_per_kn"]) / 1e6
-        if "delay_pressure_mpa" in meta:
-            delays["delay_pressure"] = float(meta["delay_pressure_mpa"]) * 1e6
-        if "compression_modulus_mpa" in meta:
-            delays["compression_modulus"] = float(meta["compression_modulus_mpa"]) * 1e6
-        for n in ("compression_air", "compression_share_extend", "compression_share_retract", "compression_release"):
-            if n in meta:
-                delays[n] = float(meta[n])
+        delays = _delays_from_table(meta)
         from hydrapos.calibration.supply import SupplyModel
 
         supply = SupplyModel.from_table(doc["supply"], str(path)) if "supply" in doc else None
@@ -210,4 +190,55 @@ class Calibration:
             if not 0.0 < own.factor < 10.0:
                 raise CalibrationError(f"{path}: cylinder[{i}]: k_factor {own.factor:g} out of range (0, 10)")
             cylinders[key] = own
-        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply, cylinders)
+        valves = {}
+        for i, row in enumerate(doc.get("cylinder_valve", []), start=1):
+            try:
+                valves[str(row["cylinder"])] = {"opening_dip": float(row["opening_dip_ms"]) / 1e3, **_delays_from_table(row)}
+            except KeyError as e:
+                raise CalibrationError(f"{path}: cylinder_valve[{i}]: missing field {e.args[0]!r}") from None
+            except (TypeError, ValueError) as e:
+                raise CalibrationError(f"{path}: cylinder_valve[{i}]: {e}") from None
+        return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply, cylinders, valves)
+
+
+_TIMES = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
+
+
+def _delays_table(delays: dict[str, float]) -> dict[str, float]:
+    """Delay and compression settings (SI) as a TOML table's fields in engineering units."""
+    table = {}
+    for name, value in delays.items():
+        if name.startswith("delay_slope"):
+            table[f"{name}_ms_per_mpa"] = value * 1e3 * 1e6
+        elif name.startswith("delay_load"):
+            table[f"{name}_ms_per_kn"] = value * 1e3 * 1e3
+        elif name == "delay_pressure":
+            table["delay_pressure_mpa"] = value / 1e6
+        elif name == "compression_modulus":
+            table["compression_modulus_mpa"] = value / 1e6
+        elif name.startswith("compression_"):
+            table[name] = value
+        else:
+            table[f"{name}_ms"] = value * 1e3
+    return table
+
+
+def _delays_from_table(table) -> dict[str, float]:
+    """The settings :func:`_delays_table` writes, back in SI (fields it does not know are left)."""
+    delays = {n: float(table[f"{n}_ms"]) / 1e3 for n in (*_TIMES, "delay_on_undrained", "delay_on_retract_stop")
+              if f"{n}_ms" in table}
+    for n in _TIMES:
+        slope = n.replace("delay_", "delay_slope_")
+        if f"{slope}_ms_per_mpa" in table:
+            delays[slope] = float(table[f"{slope}_ms_per_mpa"]) / 1e9
+    for n in ("delay_load_off", "delay_load_off_retract"):
+        if f"{n}_ms_per_kn" in table:
+            delays[n] = float(table[f"{n}_ms_per_kn"]) / 1e6
+    if "delay_pressure_mpa" in table:
+        delays["delay_pressure"] = float(table["delay_pressure_mpa"]) * 1e6
+    if "compression_modulus_mpa" in table:
+        delays["compression_modulus"] = float(table["compression_modulus_mpa"]) * 1e6
+    for n in ("compression_air", "compression_share_extend", "compression_share_retract", "compression_release"):
+        if n in table:
+            delays[n] = float(table[n])
+    return delays

@@ -237,7 +237,8 @@ def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: floa
 
 
 def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibration | None = None,
-                   closures: bool = True, delays: dict[str, float] | None = None) -> tuple[Calibration, list[FullStroke]]:
+                   closures: bool = True, delays: dict[str, float] | None = None,
+                   per_cylinder: bool = False) -> tuple[Calibration, list[FullStroke]]:
     """Flow models from the full strokes of logs, without a displacement sensor.
 
     With one stroke in a direction F is taken from ``prior`` (or the circuit's Coulomb
@@ -248,7 +249,12 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
     from a cylinder with a displacement sensor and the same valve and hoses) or, without them,
     the circuit's own with its valve matched to the logs' opening dips
     (:func:`valve.circuit_delays`: the closures cannot pin the delays themselves).
+    ``per_cylinder`` (a face's logs): each cylinder's k (:func:`cylinder_factors`) and, where
+    the delays are the circuit's, its valve's delays from its own opening dips
+    (:func:`valve.cylinder_delays`).
     """
+    if per_cylinder:
+        need_cylinders([lg.name for lg in logs if lg.cylinder is None])
     strokes = [s for log in logs for s in full_strokes(log)]
     cyl = circuit.cylinder
     models = {}
@@ -267,17 +273,37 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
     # the filling chamber's compression from the circuit, as the operating points' calibration has it
     cal = Calibration(models, source="self-calibration from full strokes",
                       delays={**compression_settings(circuit), **(delays or {})}, supply=supply)
+    matched = None
     if closures:
         from hydrapos.calibration.closure import fit_closures
         from hydrapos.calibration.valve import with_circuit_delays
 
         if delays is None:
-            cal = with_circuit_delays(cal, logs, circuit, pipe)[0]
+            cal, _, matched = with_circuit_delays(cal, logs, circuit, pipe)
         try:
             cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=True)[0]
         except CalibrationError:
             pass  # no closure with both directions: the full strokes' fit stands
+    if per_cylinder:
+        cal = per_cylinder_calibration(cal, strokes, logs, pipe, matched)
     return cal, strokes
+
+
+def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: list[Log], pipe: str,
+                             matched: Circuit | None) -> Calibration:
+    """``cal`` (a face's) with each cylinder's k from its full strokes, and with ``matched`` (the
+    circuit with its valve matched to the logs' opening dips, whose delays ``cal`` has) each
+    cylinder's valve delays from its own dips; without it (a sensor cylinder's delays kept) the
+    delays stay the face's."""
+    from dataclasses import replace
+
+    cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
+    if matched is None:
+        return cal
+    from hydrapos.calibration.valve import cylinder_delays
+
+    face = {k: v for k, v in cal.delays.items() if k.startswith("delay_")}
+    return replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, face))
 
 
 def need_cylinders(unnamed: list[str]) -> None:
@@ -319,24 +345,35 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
     return out
 
 
-def factor_rows(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[str]) -> list[dict]:
+def factor_rows(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[str],
+                valves: dict[str, dict[str, float]] | None = None) -> list[dict]:
     """One record per cylinder (each of ``cylinders`` once, in the order given) and direction:
     ``cylinder``, ``direction``, ``k_factor``, ``k_factor_sigma``, ``n_strokes`` (no factor, no
-    stroke: NaN and 0, the face's k)."""
+    stroke: NaN and 0, the face's k); with ``valves`` (:attr:`Calibration.cylinder_valves`)
+    also ``opening_dip_ms`` and the direction's ``delay_on_ms``, ``delay_off_ms`` (NaN: the face's)."""
     rows = []
     for c in dict.fromkeys(cylinders):
         for d in ("extend", "retract"):
             own = next((v for (name, _, dd), v in factors.items() if name == c and dd == d), None)
-            rows.append({"cylinder": c, "direction": d, "k_factor": own.factor if own else float("nan"),
-                         "k_factor_sigma": own.sigma if own else float("nan"), "n_strokes": own.n_strokes if own else 0})
+            row = {"cylinder": c, "direction": d, "k_factor": own.factor if own else float("nan"),
+                   "k_factor_sigma": own.sigma if own else float("nan"), "n_strokes": own.n_strokes if own else 0}
+            if valves is not None:
+                v = valves.get(c, {})
+                on, off = ("delay_on", "delay_off") if d == "extend" else ("delay_on_retract", "delay_off_retract")
+                row.update({"opening_dip_ms": 1e3 * v.get("opening_dip", np.nan), "delay_on_ms": 1e3 * v.get(on, np.nan),
+                            "delay_off_ms": 1e3 * v.get(off, np.nan)})
+            rows.append(row)
     return rows
 
 
 def describe_factors(rows: list[dict]) -> str:
     """The per-cylinder table of :func:`factor_rows`: each cylinder's k against the face's ± its
-    standard error (strokes) per direction, or the face's where it had no full stroke."""
-    lines = ["k per cylinder against the face's (from its own full strokes; F the face's):",
-             f"  {'cylinder':12s} {'extend':24s} retract"]
+    standard error (strokes) per direction, or the face's where it had no full stroke; and its
+    valve's opening dip and delays (on / off per direction) where the rows have them."""
+    valves = "opening_dip_ms" in rows[0] if rows else False
+    lines = ["k per cylinder against the face's (from its own full strokes; F the face's)"
+             + ("; its valve's opening dip and the delays read at it (ms):" if valves else ":"),
+             f"  {'cylinder':12s} {'extend':24s} {'retract':24s}" + (" dip   extend on/off  retract on/off" if valves else "")]
     for i in range(0, len(rows), 2):
         cells = []
         for r in rows[i:i + 2]:
@@ -345,7 +382,14 @@ def describe_factors(rows: list[dict]) -> str:
             else:
                 sig = f" +/- {r['k_factor_sigma']:.3f}" if np.isfinite(r["k_factor_sigma"]) else ""
                 cells.append(f"{r['k_factor']:.3f}{sig} ({r['n_strokes']})")
-        lines.append(f"  {rows[i]['cylinder']:12s} {cells[0]:24s} {cells[1]}")
+        line = f"  {rows[i]['cylinder']:12s} {cells[0]:24s} {cells[1]:24s}"
+        if valves and np.isfinite(rows[i]["opening_dip_ms"]):
+            e, r = rows[i], rows[i + 1]
+            line += (f" {e['opening_dip_ms']:4.1f}  {e['delay_on_ms']:5.0f} / {e['delay_off_ms']:<5.0f} "
+                     f"{r['delay_on_ms']:5.0f} / {r['delay_off_ms']:.0f}")
+        elif valves:
+            line += " the face's (no opening dip)"
+        lines.append(line.rstrip())
     return "\n".join(lines)
 
 

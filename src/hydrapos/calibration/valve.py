@@ -47,6 +47,7 @@ STROKES = [Step(0, 1.0), Step(1, 12.0, True), Step(0, 1.0), Step(-1, 30.0, True)
 BENCH_MPA = (5.0, 12.0, 20.0, 31.0)  # supply pressures [MPa] of the simulated bench's full strokes
 LOAD = 15e3  # N: the simulated cycle's load, for the stop delays' change with it
 PROBE = [Step(0, 1.2), Step(1, 0.6), Step(0, 1.5), Step(-1, 0.6), Step(0, 0.2)]  # two openings from rest
+RESPONSES = (0.6, 1.8)  # per cylinder: the matched valve's times scaled so, the ends of the delays' table
 
 
 def with_valve_response(circuit: Circuit, response: float) -> Circuit:
@@ -95,9 +96,7 @@ def matched_valve(circuit: Circuit, dip: float, supply_pressure: float, seed: in
         return with_valve_response(circuit, f * nominal)
 
     def miss(f):  # (a valve too slow to open within WINDOW shows no dip: as late as the window)
-        log = Plant(scaled(f), supply_pressure=supply_pressure, seed=seed).run(PROBE)[0].as_log("probe")
-        dips = opening_dips(log)
-        return (float(np.median(dips)) if dips else WINDOW) - dip
+        return _probe_dip(scaled(f), supply_pressure, seed) - dip
 
     lo, hi = miss(FACTORS[0]), miss(FACTORS[1])
     if lo >= 0.0 or hi <= 0.0:
@@ -112,24 +111,73 @@ def circuit_delays(logs: list[Log], circuit: Circuit, pipe: str, seed: int = 1) 
     :data:`BENCH_MPA` and the delays identified with them on the working cycle at the logs' median
     rest pressure (:func:`delays.identify_delays`)."""
     dips = [d for log in logs for d in opening_dips(log)]
-    holds = [h for log in logs for a, _ in _moves(log.valve_cmd) if np.isfinite(h := _hold_level(log, a))]
-    pressure = float(np.median(holds)) if holds else 20e6
+    pressure = rest_pressure(logs)
     matched = matched_valve(circuit, float(np.median(dips)), pressure, seed) if dips else circuit
-    bench = [Plant(matched, supply_pressure=p * 1e6, seed=seed + i).run(STROKES)[0].as_log(f"circuit-{p:g}MPa")
+    return _identified(matched, pipe, pressure, seed), matched
+
+
+def rest_pressure(logs: list[Log]) -> float:
+    """The logs' median supply pressure at rest before a move [Pa] (20 MPa if none is read)."""
+    holds = [h for log in logs for a, _ in _moves(log.valve_cmd) if np.isfinite(h := _hold_level(log, a))]
+    return float(np.median(holds)) if holds else 20e6
+
+
+def _identified(circuit: Circuit, pipe: str, pressure: float, seed: int) -> dict[str, float]:
+    """The estimator's delays of ``circuit`` as a bench with a sensor finds them (the flow models
+    from its full strokes at :data:`BENCH_MPA`, the delays on the working cycle at ``pressure``)."""
+    bench = [Plant(circuit, supply_pressure=p * 1e6, seed=seed + i).run(STROKES)[0].as_log(f"circuit-{p:g}MPa")
              for i, p in enumerate(BENCH_MPA)]
-    models = calibrate_points(points_from_logs(bench, matched, pipe), matched).calibration
+    models = calibrate_points(points_from_logs(bench, circuit, pipe), circuit).calibration
     # the cycle without a load and under one: the stop delays' change with the load
-    cycles = [Plant(matched, supply_pressure=pressure, seed=seed + i).run(
+    cycles = [Plant(circuit, supply_pressure=pressure, seed=seed + i).run(
         [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{load / 1e3:g}kN")
         for i, load in enumerate((0.0, LOAD))]
     found = identify_delays(cycles, models, circuit.cylinder.stroke, pipe, loads=[0.0, LOAD])[0].delays
-    return {k: v for k, v in found.items() if k.startswith("delay_")}, matched
+    return {k: v for k, v in found.items() if k.startswith("delay_")}
+
+
+def _probe_dip(circuit: Circuit, pressure: float, seed: int) -> float:
+    """The median opening dip [s] of :data:`PROBE` on ``circuit`` (``WINDOW`` if it shows none)."""
+    dips = opening_dips(Plant(circuit, supply_pressure=pressure, seed=seed).run(PROBE)[0].as_log("probe"))
+    return float(np.median(dips)) if dips else WINDOW
+
+
+def cylinder_delays(logs: list[Log], matched: Circuit, pipe: str, face: dict[str, float],
+                    seed: int = 1) -> dict[str, dict[str, float]]:
+    """Each cylinder's valve delays from its own opening dips (a face's logs, ``cylinder`` set):
+    the delays of ``matched`` (the face's circuit with its valve matched to all the logs' dips,
+    whose delays are ``face``) and of it with its valve's times x RESPONSES, against their
+    simulated dips, read at the cylinder's median dip (linear between the three, and beyond them
+    along the end segments). Per cylinder ``opening_dip`` [s] and the delays; a cylinder with no
+    dip (no move after a rest) is left out: it keeps the face's.
+
+    Assumed, as for the face's: a valve ages as one factor on its dead time, opening and closing
+    times; the hoses, chambers and check valve are the circuit's."""
+    pressure = rest_pressure(logs)
+    nominal = matched.valve.dead_time + matched.valve.opening_time
+    table = [(_probe_dip(matched, pressure, seed), face)]
+    for f in RESPONSES:
+        scaled = with_valve_response(matched, f * nominal)
+        table.append((_probe_dip(scaled, pressure, seed), _identified(scaled, pipe, pressure, seed)))
+    table.sort(key=lambda row: row[0])
+    at = np.array([d for d, _ in table])
+    out = {}
+    for c in dict.fromkeys(lg.cylinder for lg in logs):
+        dips = [d for lg in logs if lg.cylinder == c for d in opening_dips(lg)]
+        if not dips:
+            continue
+        dip = float(np.median(dips))
+        i = int(np.clip(np.searchsorted(at, dip) - 1, 0, len(at) - 2))  # the segment, or the nearest end's
+        w = (dip - at[i]) / (at[i + 1] - at[i])
+        out[c] = {"opening_dip": dip, **{k: float((1 - w) * table[i][1][k] + w * table[i + 1][1][k])
+                                         for k in face if k in table[i][1] and k in table[i + 1][1]}}
+    return out
 
 
 def with_circuit_delays(calibration: Calibration, logs: list[Log], circuit: Circuit,
-                        pipe: str) -> tuple[Calibration, str]:
+                        pipe: str) -> tuple[Calibration, str, Circuit]:
     """``calibration`` with the circuit's valve delays (:func:`circuit_delays`) in place of its
-    own, and one line that says what they came from."""
+    own, one line that says what they came from, and the circuit with the matched valve."""
     found, matched = circuit_delays(logs, circuit, pipe)
     v = matched.valve
     valve = f"dead time {v.dead_time * 1e3:.1f} ms, opening {v.opening_time * 1e3:.1f} ms"
@@ -138,4 +186,4 @@ def with_circuit_delays(calibration: Calibration, logs: list[Log], circuit: Circ
                                               ("delay_on", "delay_off", "delay_on_undrained", "delay_on_retract",
                                                "delay_off_retract", "delay_on_retract_stop") if k in found))
     source = f"{calibration.source}; valve delays from the circuit, its valve matched to the logs' opening ({valve})"
-    return dataclasses.replace(calibration, delays={**calibration.delays, **found}, source=source), said
+    return dataclasses.replace(calibration, delays={**calibration.delays, **found}, source=source), said, matched

@@ -196,7 +196,9 @@ class PressureBased(_CutOff):
         self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, cylinders=cylinders,
                                                           settings=settings)
         st = self.estimator.settings
-        super().__init__(stroke, run_on_time=st.delay_off, run_on_retract=st.delay_off_retract, **kw)
+        # each cylinder's off delays (its own valve's, where the calibration has them)
+        super().__init__(stroke, run_on_time=self.estimator.prm[:, EK.DELAY_OFF_E].copy(),
+                         run_on_retract=self.estimator.prm[:, EK.DELAY_OFF_R].copy(), **kw)
         # s/N, extending and retracting: given (from sensor logs at two loads), else the stop delays'
         # change with the load that the calibration's estimator follows (the same valve closing)
         self.run_on_per_load = ((st.delay_load_off, st.delay_load_off_retract) if run_on_per_load is None

@@ -207,6 +207,17 @@ SETTING_COLUMNS = {
 }
 
 
+def _fill_settings(prm: np.ndarray, st: EstimatorSettings) -> None:
+    """Write the settings into the parameter rows ``prm`` (a view: all cylinders', or some)."""
+    for column, name in SETTING_COLUMNS.items():
+        prm[:, column] = getattr(st, name)
+    prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
+    prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
+    prm[:, EK.DELAY_ON_RS] = prm[:, EK.DELAY_ON_R] if st.delay_on_retract_stop is None else st.delay_on_retract_stop
+    prm[:, EK.DELAY_ON_EU] = st.delay_on if st.delay_on_undrained is None else st.delay_on_undrained
+    prm[:, EK.LOAD_MIN_TIME_R] = st.load_min_time if st.load_min_time_retract is None else st.load_min_time_retract
+
+
 #: the estimate's outputs and their types
 OUTPUTS = {"x": np.float64, "sigma": np.float64, "flow": np.float64, "load": np.float64, "flags": np.uint8}
 
@@ -274,14 +285,7 @@ class StrokeEstimator:
             self.prm[j, [EK.K_E, EK.F_E, EK.N_E, EK.AIN_E, EK.AOUT_E]] = e.k, e.force, e.exponent, e.area_in, e.area_out
             self.prm[j, [EK.K_R, EK.F_R, EK.N_R, EK.AIN_R, EK.AOUT_R]] = r.k, r.force, r.exponent, r.area_in, r.area_out
         self.prm[:, EK.STROKE] = stroke
-        for column, name in SETTING_COLUMNS.items():
-            self.prm[:, column] = getattr(st, name)
-        self.prm[:, EK.DELAY_ON_R] = st.delay_on if st.delay_on_retract is None else st.delay_on_retract
-        self.prm[:, EK.DELAY_OFF_R] = st.delay_off if st.delay_off_retract is None else st.delay_off_retract
-        self.prm[:, EK.DELAY_ON_RS] = self.prm[:, EK.DELAY_ON_R] if st.delay_on_retract_stop is None else st.delay_on_retract_stop
-        self.prm[:, EK.DELAY_ON_EU] = st.delay_on if st.delay_on_undrained is None else st.delay_on_undrained
-        self.prm[:, EK.LOAD_MIN_TIME_R] = (st.load_min_time if st.load_min_time_retract is None
-                                           else st.load_min_time_retract)
+        _fill_settings(self.prm, st)
         self.state = np.zeros((self.n, EK.N_STATE))
         self.place(x0)
         self.state[:, EK.SIG] = np.broadcast_to(sigma0, (self.n,))
@@ -305,8 +309,9 @@ class StrokeEstimator:
                          cylinders: Sequence[str | None] | None = None, **kw):
         """An estimator with a calibration's models; its leave-one-out error as ``sigma_rel`` and
         its identified valve delays, where it has them. ``cylinders``: the names of a face's
-        cylinders, one estimator column each, each with its own k where the calibration has it
-        (:attr:`Calibration.cylinders`), else the pipe layout's."""
+        cylinders, one estimator column each, each with its own k and valve delays where the
+        calibration has them (:attr:`Calibration.cylinders`, :attr:`Calibration.cylinder_valves`),
+        else the pipe layout's. The estimator's ``settings`` stay the face's."""
         from dataclasses import replace
 
         if cylinders is None:
@@ -332,7 +337,12 @@ class StrokeEstimator:
                 err = sup.rms_error_pct / 100.0
             settings = replace(settings, supply_a=sup.a, supply_b=sup.b, supply_error=max(err, 0.003),
                                supply_drop_error=drop_err, supply_g_extend=sup.g_extend, supply_g_retract=sup.g_retract)
-        return cls(ext, ret, stroke, settings=settings, **kw)
+        est = cls(ext, ret, stroke, settings=settings, **kw)
+        for j, c in enumerate(cylinders or ()):  # a cylinder's own valve: its delays in its row
+            if c in calibration.cylinder_valves:
+                own = {k: v for k, v in calibration.cylinder_valves[c].items() if k != "opening_dip"}
+                _fill_settings(est.prm[j:j + 1], replace(settings, **own))
+        return est
 
     def update(self, time, valve_cmd, p_in, p_out, out=None) -> dict[str, np.ndarray]:
         """Estimate over a chunk of samples (SI). ``time`` (M,); the others (M,) or (M, N): one

@@ -1,8 +1,10 @@
 """A face whose valves aged apart: logs to calibrate per cylinder from, and runs it never saw.
 
 Each cylinder is the paper-dn20 preset with its valve's port coefficient (both sections, P->C
-and C->T) times a factor drawn log-normal (σ 10 %) and its friction (static and Coulomb) times
-one drawn uniform in 0.7-1.3 (seals worn apart: what the per-cylinder k assumes does not age).
+and C->T) times a factor drawn log-normal (σ 10 %), its valve's response (dead time, opening and
+closing times together) times one drawn log-normal (σ 30 %: the preset's 50 ms to open becomes
+25-100 ms), and its friction (static and Coulomb) times one drawn uniform in 0.7-1.3 (seals worn
+apart: what the per-cylinder k assumes does not age).
 Assumed: each cylinder is a circuit of its own with its own supply at the set pressure (a face's
 shared main line, its drop along the face and the neighbours' moves are not simulated).
 
@@ -10,7 +12,7 @@ shared main line, its drop along the face and the neighbours' moves are not simu
 file per supply pressure, the cylinders' rows interleaved with a ``cylinder`` column, no
 displacement sensor, the simulator's truth as ``true_*`` columns), and ``valves.csv``: each
 cylinder's draws and the truth to judge a calibration by, the steady model's flow of its circuit
-over the preset's (Eqs. 1-14). ``benchmarks/face.py`` measures what the calibration per cylinder
+over the preset's (Eqs. 1-14) and its valve's response (dead time + opening time). ``benchmarks/face.py`` measures what the calibration per cylinder
 makes of them.
 """
 
@@ -39,18 +41,20 @@ CYLINDERS = 24
 SEED = 2026
 
 
-def aged_face(n: int = CYLINDERS, seed: int = SEED) -> tuple[Circuit, list[Circuit], np.ndarray, np.ndarray]:
-    """The preset, the face's n circuits, and their draws: valve factors (log-normal, σ 0.1) and
-    friction factors (uniform 0.7-1.3)."""
+def aged_face(n: int = CYLINDERS, seed: int = SEED) -> tuple[Circuit, list[Circuit], dict[str, np.ndarray]]:
+    """The preset, the face's n circuits, and their draws: ``valve_k`` (log-normal, σ 0.1),
+    ``response`` (log-normal, σ 0.3) and ``friction`` (uniform 0.7-1.3) factors."""
     base = load_preset("paper-dn20")
     rng = np.random.default_rng(seed)
-    valve = np.exp(rng.normal(0.0, 0.1, n))
-    friction = rng.uniform(0.7, 1.3, n)
-    circuits = [replace(base, valve=replace(base.valve, k=base.valve.k * v),
-                        load=replace(base.load, static_friction=base.load.static_friction * f,
-                                     coulomb_friction=base.load.coulomb_friction * f))
-                for v, f in zip(valve, friction)]
-    return base, circuits, valve, friction
+    draws = {"valve_k": np.exp(rng.normal(0.0, 0.1, n)), "friction": rng.uniform(0.7, 1.3, n),
+             "response": np.exp(rng.normal(0.0, 0.3, n))}
+    v = base.valve
+    circuits = [replace(base, valve=replace(v, k=v.k * kf, dead_time=v.dead_time * rf, opening_time=v.opening_time * rf,
+                                            closing_time=v.closing_time * rf),
+                        load=replace(base.load, static_friction=base.load.static_friction * ff,
+                                     coulomb_friction=base.load.coulomb_friction * ff))
+                for kf, ff, rf in zip(draws["valve_k"], draws["friction"], draws["response"])]
+    return base, circuits, draws
 
 
 def names(n: int) -> list[str]:
@@ -94,15 +98,16 @@ def aged_face_experiment(out: Path) -> list[Path]:
     """The experiment: the face's logs and its valves' truth (module docstring)."""
     import pandas as pd
 
-    base, circuits, valve, friction = aged_face()
+    base, circuits, draws = aged_face()
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     paths = []
     for kind, runs, schedule in (("face", CAL_RUNS, CALIBRATE), ("unseen", UNSEEN_RUNS, UNSEEN)):
         for p, seed in runs:
             paths.append(write_face_log(run_face(circuits, p, seed, schedule), logs / f"{kind}-{p / 1e6:g}MPa.parquet"))
-    table = pd.DataFrame({"cylinder": names(len(circuits)), "valve_k_factor": valve, "friction_factor": friction,
-                          "flow_ratio_extend": flow_ratios(base, circuits, "extend"),
+    table = pd.DataFrame({"cylinder": names(len(circuits)), "valve_k_factor": draws["valve_k"],
+                          "valve_response_ms": [1e3 * (c.valve.dead_time + c.valve.opening_time) for c in circuits],
+                          "friction_factor": draws["friction"], "flow_ratio_extend": flow_ratios(base, circuits, "extend"),
                           "flow_ratio_retract": flow_ratios(base, circuits, "retract")})
     csv = out / "valves.csv"
     table.to_csv(csv, index=False, float_format="%.5f")

@@ -215,7 +215,8 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     from hydrapos.control.loop import run_moves
 
     for x0, target in ((0.2, 0.7), (0.7, 0.25)):
-        for calibration, bound in ((cal, lambda e: e <= 5e-3), (replace(cal, cylinders={}), lambda e: e > 15e-3)):
+        for calibration, bound in ((cal, lambda e: e <= 5e-3),
+                                   (replace(cal, cylinders={}, cylinder_valves={}), lambda e: e > 15e-3)):
             plant = Plant(list(worn_face[1]), supply_pressure=18e6, x0=x0, seed=3)
             plant.run([Step(0, 0.5)])
             ctl = PressureBased(calibration, 0.9, pipe="DN20", cylinders=list("ABC"))

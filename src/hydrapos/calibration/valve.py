@@ -168,7 +168,7 @@ def cylinder_delays(logs: list[Log], matched: Circuit, pipe: str, face: dict[str
             continue
         dip = float(np.median(dips))
         i = int(np.clip(np.searchsorted(at, dip) - 1, 0, len(at) - 2))  # the segment, or the nearest end's
-        w = (dip - at[i]) / (at[i + 1] - at[i])
+        w = (dip - at[i]) / (at[i + 1] - at[i]) if at[i + 1] > at[i] else 0.0
         out[c] = {"opening_dip": dip, **{k: float((1 - w) * table[i][1][k] + w * table[i + 1][1][k])
                                          for k in face if k in table[i][1] and k in table[i + 1][1]}}
     return out

@@ -333,7 +333,8 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
                            ('pipe = "DN20"\ndirection = "extend"\nk_factor', 'pipe = "DN10"\ndirection = "extend"\nk_factor',
                             "cylinder[1]: no extend model for pipe 'DN10'"),
                            ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'"),
-                           ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'")):
+                           ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'"),
+                           ("delay_on_ms = 91.0", "delay_on_ms = -5.0", "cylinder_valve[1]: delay_on -0.005 out of range")):
         assert old in text, old
         (tmp_path / "bad.toml").write_text(text.replace(old, new))
         with pytest.raises(CalibrationError, match=re.escape(says)):

@@ -193,11 +193,15 @@ class Calibration:
         valves = {}
         for i, row in enumerate(doc.get("cylinder_valve", []), start=1):
             try:
-                valves[str(row["cylinder"])] = {"opening_dip": float(row["opening_dip_ms"]) / 1e3, **_delays_from_table(row)}
+                valve = {"opening_dip": float(row["opening_dip_ms"]) / 1e3, **_delays_from_table(row)}
             except KeyError as e:
                 raise CalibrationError(f"{path}: cylinder_valve[{i}]: missing field {e.args[0]!r}") from None
             except (TypeError, ValueError) as e:
                 raise CalibrationError(f"{path}: cylinder_valve[{i}]: {e}") from None
+            wrong = [k for k, v in valve.items() if not np.isfinite(v) or (k in ("opening_dip", *_TIMES) and v < 0)]
+            if wrong:
+                raise CalibrationError(f"{path}: cylinder_valve[{i}]: {wrong[0]} {valve[wrong[0]]:g} out of range")
+            valves[str(row["cylinder"])] = valve
         return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply, cylinders, valves)
 
 

@@ -378,7 +378,7 @@ def describe_factors(rows: list[dict]) -> str:
         cells = []
         for r in rows[i:i + 2]:
             if not r["n_strokes"]:
-                cells.append("the face's (no full stroke)")
+                cells.append("the face's: no stroke")
             else:
                 sig = f" +/- {r['k_factor_sigma']:.3f}" if np.isfinite(r["k_factor_sigma"]) else ""
                 cells.append(f"{r['k_factor']:.3f}{sig} ({r['n_strokes']})")

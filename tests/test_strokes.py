@@ -185,6 +185,7 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "k per cylinder against the face's" in out
+    assert "standing out from the face" in out and "B extend k 0.93" in out and "A extend" not in out
     assert {f.name for f in (tmp_path / "report").iterdir()} == {"cylinder_factors.csv", "cylinder_factors.png"}
     import pandas as pd
 
@@ -287,6 +288,20 @@ def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
         x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
         errors.append(np.max(np.abs(x - r.true["x"])))
     assert errors[0] <= 11e-3 and errors[1] > errors[0] + 4e-3, errors
+
+
+def test_the_cylinders_that_stand_out_from_the_face_are_named():
+    """Five cylinders by hand: k 1.00, 1.01, 0.99, 1.00 and 0.80 extending (median 1.00, median
+    absolute deviation 0.01, so a robust sigma of 0.0148: 0.80 is 13.5 of them out, 1.01 is
+    0.7); dips 36.0-36.5 ms and one of 60 ms (the 1 ms floor: 24 out). Retracting, all alike."""
+    from hydrapos.calibration.strokes import standing_out
+
+    rows = []
+    for c, k, dip in zip("ABCDE", (1.0, 1.01, 0.99, 1.0, 0.8), (36.0, 36.5, 35.8, 36.2, 60.0)):
+        rows += [{"cylinder": c, "direction": "extend", "k_factor": k, "opening_dip_ms": dip},
+                 {"cylinder": c, "direction": "retract", "k_factor": 1.0, "opening_dip_ms": dip}]
+    assert standing_out(rows) == ["E extend k 0.800 (face 1.000)", "E valve dip 60.0 ms (face 36.2 ms)"]
+    assert standing_out(rows[:4]) == []  # two cylinders: no face to stand out from
 
 
 def test_per_cylinder_json_is_one_object_per_cylinder_and_direction(worn_face, capsys):

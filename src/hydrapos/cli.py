@@ -335,11 +335,15 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
 
             echo(describe_supply(cal.supply).replace(" moves:", source))
         if per_cylinder:  # each cylinder's k, and its valve's delays where they are the circuit's
-            from hydrapos.calibration.strokes import describe_factors, factor_rows, per_cylinder_calibration, write_factor_report
+            from hydrapos.calibration.strokes import (STAND_OUT, describe_factors, factor_rows, per_cylinder_calibration,
+                                                     standing_out, write_factor_report)
 
             cal = per_cylinder_calibration(cal, strokes, data, pipe, matched)
             rows = factor_rows(cal.cylinders, [lg.cylinder for lg in data], cal.cylinder_valves if matched else None)
             echo(describe_factors(rows))
+            odd = standing_out(rows)
+            if odd:
+                echo(f"standing out from the face (beyond {STAND_OUT:g} robust standard deviations): {'; '.join(odd)}")
             if report_dir:
                 written = write_factor_report(rows, report_dir)
                 echo(f"per-cylinder table and figure written to {', '.join(map(str, written))}")

@@ -393,6 +393,29 @@ def describe_factors(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+STAND_OUT = 3.0  # robust standard deviations from the face's median beyond which a cylinder is named
+FLOORS = {"k_factor": 0.005, "opening_dip_ms": 1.0}  # the spread's floor: 0.5 % of k, 1 ms of dip
+
+
+def standing_out(rows: list[dict]) -> list[str]:
+    """The cylinders of :func:`factor_rows` whose k (per direction) or valve dip lies more than
+    STAND_OUT robust standard deviations (1.4826 x the median absolute deviation, at least
+    FLOORS) from the face's median: the valves to look at first. One text per finding."""
+    found = []
+    for key, fmt in (("k_factor", "{:.3f}"), ("opening_dip_ms", "{:.1f} ms")):
+        for d in ("extend", "retract") if key == "k_factor" else ("extend",):
+            sub = [r for r in rows if r["direction"] == d and np.isfinite(r.get(key, np.nan))]
+            if len(sub) < 3:
+                continue
+            v = np.array([r[key] for r in sub])
+            mid = float(np.median(v))
+            spread = max(1.4826 * float(np.median(np.abs(v - mid))), FLOORS[key])
+            what = f"{d} k" if key == "k_factor" else "valve dip"
+            found += [f"{r['cylinder']} {what} {fmt.format(r[key])} (face {fmt.format(mid)})" for r in sub
+                      if abs(r[key] - mid) > STAND_OUT * spread]
+    return found
+
+
 def write_factor_report(rows: list[dict], out) -> list:
     """The per-cylinder table as CSV and a figure of each cylinder's k against the face's, with
     its standard error, in the folder ``out``: a valve that fouls shows as a falling bar."""

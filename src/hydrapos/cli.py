@@ -271,7 +271,8 @@ def calibrate_drops(file, as_json):
                    "a displacement sensor and the same valve and hoses) and refit only k and F.")
 @click.option("--per-cylinder", "per_cylinder", is_flag=True,
               help="With --self, on a face's logs (a cylinder column): also each cylinder's own k from its own "
-                   "full strokes (F the face's), for valves that age apart; the estimator takes them by name.")
+                   "full strokes (F the face's) and, unless --delays-from, its valve's delays from its own "
+                   "opening dips, for valves that age apart; the estimator takes them by name.")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
               help="With --per-cylinder: write each cylinder's k against the face's as CSV and a figure here.")
 @circuit_options
@@ -283,7 +284,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
 
     A log of a face (a `cylinder` column) gives every one of its cylinders: one calibration
     for the face's cylinders of this pipe layout, fitted on all their strokes, and with
-    --per-cylinder each cylinder's k against it."""
+    --per-cylinder each cylinder's k against it and its valve's delays."""
     from hydrapos.calibration.points import calibrate_points, format_table
     from hydrapos.calibration.strokes import need_cylinders, points_from_logs, self_calibrate
     from hydrapos.io import read_logs

@@ -351,10 +351,11 @@ def factor_rows(factors: dict[tuple[str, str, str], CylinderK], cylinders: list[
     ``cylinder``, ``direction``, ``k_factor``, ``k_factor_sigma``, ``n_strokes`` (no factor, no
     stroke: NaN and 0, the face's k); with ``valves`` (:attr:`Calibration.cylinder_valves`)
     also ``opening_dip_ms`` and the direction's ``delay_on_ms``, ``delay_off_ms`` (NaN: the face's)."""
+    by_name = {(name, d): v for (name, _, d), v in factors.items()}  # (one pipe layout)
     rows = []
     for c in dict.fromkeys(cylinders):
         for d in ("extend", "retract"):
-            own = next((v for (name, _, dd), v in factors.items() if name == c and dd == d), None)
+            own = by_name.get((c, d))
             row = {"cylinder": c, "direction": d, "k_factor": own.factor if own else float("nan"),
                    "k_factor_sigma": own.sigma if own else float("nan"), "n_strokes": own.n_strokes if own else 0}
             if valves is not None:

@@ -186,7 +186,8 @@ class PressureBased(_CutOff):
     ``observe_load`` runs the estimator's load observer (``calibration.supply`` needed);
     ``run_on_per_load`` [s/N] is how the run-on changes with that load (a sensor log's), by
     default the calibration's stop delays' change with it. ``cylinders``: the names of a face's
-    cylinders (``n`` of them), each estimated with its own k where the calibration has one."""
+    cylinders (``n`` of them), each estimated with its own k and valve delays where the
+    calibration has them, and each cut off with its own valve's off delay."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
                  observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None,

@@ -314,16 +314,16 @@ class StrokeEstimator:
         else the pipe layout's. The estimator's ``settings`` stay the face's."""
         from dataclasses import replace
 
+        face = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
         if cylinders is None:
-            ext, ret = calibration.model(pipe, "extend"), calibration.model(pipe, "retract")
+            ext, ret = face
         else:
             if kw.pop("n", len(cylinders)) != len(cylinders):
                 raise HydraposError("n and cylinders disagree: give one of them")
             ext = [calibration.model(pipe, "extend", c) for c in cylinders]
             ret = [calibration.model(pipe, "retract", c) for c in cylinders]
         settings = kw.pop("settings", None) or EstimatorSettings()
-        sigma = max(calibration.model(pipe, "extend").loo_rms_error_pct,
-                    calibration.model(pipe, "retract").loo_rms_error_pct) / 100.0
+        sigma = max(m.loo_rms_error_pct for m in face) / 100.0
         if np.isfinite(sigma):
             settings = replace(settings, sigma_rel=max(sigma, 1e-3))
         if calibration.delays:
@@ -361,8 +361,7 @@ class StrokeEstimator:
                     _time_major(p_out, m, n, "p_out")]
         one = np.ndim(p_in) == 1
         if out is None:
-            rows = [np.empty((n, m), dtype) for dtype in OUTPUTS.values()]
-            out = dict(zip(OUTPUTS, (r[0] if one else r.T for r in rows)))
+            out, rows = self._fresh(m, one)
         else:
             rows = _rows(out, (m,) if one else (m, n), (n, m), (lambda a: a[None, :]) if one else (lambda a: a.T))
         if m > EK.TIME_CHUNK:
@@ -394,8 +393,13 @@ class StrokeEstimator:
         transpose of a C-ordered (N, M) array, the loop's layout."""
         if single and self.n != 1:
             raise HydraposError(f"(M,) outputs are for one cylinder; this estimator has {self.n}")
-        return {name: (r[0] if single else r.T) for name, r in
-                ((name, np.empty((self.n, m), dtype)) for name, dtype in OUTPUTS.items())}
+        return self._fresh(m, single)[0]
+
+    def _fresh(self, m: int, single: bool) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        """New outputs for ``m`` samples as :meth:`outputs` gives them, and the loop's (N, M) rows
+        behind them (no check to make: they are laid out as the loop writes)."""
+        rows = [np.empty((self.n, m), dtype) for dtype in OUTPUTS.values()]
+        return dict(zip(OUTPUTS, (r[0] if single else r.T for r in rows))), rows
 
     def _time_error(self, time, bad):
         prev = time[bad - 1] if bad > 0 else self.state[0, EK.T_LAST]

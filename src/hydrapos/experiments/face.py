@@ -2,8 +2,8 @@
 
 Each cylinder is the paper-dn20 preset with its valve's port coefficient (both sections, P->C
 and C->T) times a factor drawn log-normal (σ 10 %), its valve's response (dead time, opening and
-closing times together) times one drawn log-normal (σ 30 %: the preset's 50 ms to open becomes
-25-100 ms), and its friction (static and Coulomb) times one drawn uniform in 0.7-1.3 (seals worn
+closing times together) times one drawn log-normal (σ 30 %: the default face's 24 draws take
+the preset's 50 ms to open to 33-129 ms), and its friction (static and Coulomb) times one drawn uniform in 0.7-1.3 (seals worn
 apart: what the per-cylinder k assumes does not age).
 Assumed: each cylinder is a circuit of its own with its own supply at the set pressure (a face's
 shared main line, its drop along the face and the neighbours' moves are not simulated).
@@ -12,8 +12,8 @@ shared main line, its drop along the face and the neighbours' moves are not simu
 file per supply pressure, the cylinders' rows interleaved with a ``cylinder`` column, no
 displacement sensor, the simulator's truth as ``true_*`` columns), and ``valves.csv``: each
 cylinder's draws and the truth to judge a calibration by, the steady model's flow of its circuit
-over the preset's (Eqs. 1-14) and its valve's response (dead time + opening time). ``benchmarks/face.py`` measures what the calibration per cylinder
-makes of them.
+over the preset's (Eqs. 1-14) and its valve's response (dead time + opening time).
+``benchmarks/face.py`` measures what the calibration per cylinder makes of them.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from hydrapos.sim.result import SimResult
 #: the logs the face calibrates from: each cylinder extends, retracts and extends to its stops
 CALIBRATE = [Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 30.0, True), Step(-1, 0.4),
              Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 0.5)]
-#: the runs it never sees: full moves with partial ones (and reversals of direction) between
+#: the runs it never sees: full moves with partial ones between
 UNSEEN = [Step(0, 1.0), Step(1, 20.0, True), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0), Step(-1, 30.0, True),
           Step(0, 1.0), Step(1, 3.0), Step(0, 1.0), Step(-1, 2.0), Step(0, 1.0)]
 CAL_RUNS = ((12e6, 1), (24e6, 2))  # (supply pressure [Pa], seed)

@@ -286,7 +286,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
     for the face's cylinders of this pipe layout, fitted on all their strokes, and with
     --per-cylinder each cylinder's k against it and its valve's delays."""
     from hydrapos.calibration.points import calibrate_points, format_table
-    from hydrapos.calibration.strokes import need_cylinders, points_from_logs, self_calibrate
+    from hydrapos.calibration.strokes import need_cylinders, points_from_logs, self_calibrate, with_stroke_reference
     from hydrapos.io import read_logs
 
     circuit = pick_circuit(preset, params_file)
@@ -331,6 +331,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
             source = " moves (their steady parts):"
         except CalibrationError as e:
             echo(f"no refit on closures ({e}): the full strokes' fit stands")
+        cal = with_stroke_reference(cal, strokes, circuit.cylinder.stroke)  # with the final F (what a learner reads against)
         if cal.supply is not None:
             from hydrapos.calibration.supply import describe_supply
 
@@ -423,7 +424,10 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
               "for several cylinders, every cylinder's estimated stroke over time.")
 @click.option("--observe-load", is_flag=True, help="Estimate an unknown load as the moves go (needs the calibration's "
               "supply relation, from `calibrate logs`).")
-def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, observe_load):
+@click.option("--learn", "learn_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Learn each cylinder's k from its full strokes as the log goes, estimate with it from each stroke "
+              "on, and write the calibration with the learnt k per cylinder (TOML) here: a face's log.")
+def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, observe_load, learn_file):
     """Estimate the stroke of a LOG (shared/DATA.md section 1) from its inlet and return
     pressure: stroke, flow, uncertainty, estimated load and fault flags per sample.
 
@@ -445,8 +449,18 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "
                                "calibration has not got; calibrate from logs (`hydrapos calibrate logs`)")
     settings = EstimatorSettings(observe_load=observe_load)
+    learner = None
+    if learn_file is not None:
+        from hydrapos.calibration.learning import StrokeLearner
+
+        if logs[0].cylinder is None:
+            raise click.UsageError(f"{log}: --learn learns a face's cylinders apart and needs a `cylinder` column; "
+                                   "this log has none")
+        # each piston where the log's first estimate puts it: at the retracted stop (the estimator starts at 0)
+        learner = StrokeLearner(cal, pipe, [lg.cylinder for lg in logs], circuit.cylinder.stroke,
+                                logs[0].sample_rate, at_stop=-1)
     estimates = _estimate_logs(logs, lambda names: StrokeEstimator.from_calibration(
-        cal, circuit.cylinder.stroke, pipe=pipe, cylinders=names, settings=settings))
+        cal, circuit.cylinder.stroke, pipe=pipe, cylinders=names, settings=settings), learner)
     frames = []
     for lg, o in zip(logs, estimates):
         df = pd.DataFrame({"time_s": lg.time, "valve_cmd": lg.valve_cmd, "x_est_mm": o["x"] * 1e3,
@@ -480,6 +494,20 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "
                        f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
+    if learner is not None:
+        learnt = learner.calibration_learnt()
+        learnt.save(learn_file)
+        counts = {d: int(learner.count[d].sum()) for d in learner.count}
+        reference = ("the full strokes' reference in the calibration" if all(
+            np.isfinite(m.stroke_k) for m in learner.models.values()) else "the face's median (the calibration has no "
+            "full strokes' reference: self-calibrate from full strokes at two pressures or more for one)")
+        click.echo(f"learnt from {counts['extend']} extending and {counts['retract']} retracting full strokes, "
+                   f"against {reference} -> {learn_file}")
+        for c in learner.names:
+            own = [f"{d} k x{learnt.cylinders[key].factor:.3f} ({learnt.cylinders[key].n_strokes} strokes)"
+                   for d in ("extend", "retract")
+                   if (key := (c, learner.pipe, d)) in learnt.cylinders and learner.count[d][learner.names.index(c)]]
+            click.echo(f"  {c}: " + (", ".join(own) if own else "no full stroke: the calibration's k"))
     if plot:
         if len(frames) > 1:
             _plot_face(logs, frames, plot, str(log))
@@ -487,10 +515,16 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             _plot_estimate(frames[0].reset_index(drop=True), plot, str(log))
 
 
-def _estimate_logs(logs, make) -> list[dict[str, np.ndarray]]:
+LEARN_BLOCK = 1.0  # s of every log between the learner's k going into the estimators (``estimate --learn``)
+
+
+def _estimate_logs(logs, make, learner=None) -> list[dict[str, np.ndarray]]:
     """Each log's estimate (:meth:`StrokeEstimator.update`'s arrays). Logs on one time axis (a
     face's logger samples every cylinder at once) run together through one estimator of their N
-    cylinders, ``make(names)``; a log on a time axis of its own, alone."""
+    cylinders, ``make(names)``; a log on a time axis of its own, alone. With ``learner`` (a
+    :class:`StrokeLearner` of the logs' cylinders) every log goes ``LEARN_BLOCK`` at a time, in
+    time order across them, through the learner too, and each block's estimate is made with the
+    k learnt from the full strokes before it."""
     groups: list[list[int]] = []
     for i, lg in enumerate(logs):
         group = next((g for g in groups if np.array_equal(logs[g[0]].time, lg.time)), None)
@@ -498,13 +532,35 @@ def _estimate_logs(logs, make) -> list[dict[str, np.ndarray]]:
             groups.append([i])
         else:
             group.append(i)
-    estimates: list = [None] * len(logs)
+    data = []
     for group in groups:
         def stack(get):
             return np.column_stack([get(logs[i]) for i in group])
 
-        o = make([logs[i].cylinder for i in group]).update(logs[group[0]].time, stack(lambda lg: lg.valve_cmd),
-                                    stack(lambda lg: lg.channels["p_in"]), stack(lambda lg: lg.channels["p_out"]))
+        data.append((logs[group[0]].time, stack(lambda lg: lg.valve_cmd), stack(lambda lg: lg.channels["p_in"]),
+                     stack(lambda lg: lg.channels["p_out"])))
+    names = [[logs[i].cylinder for i in group] for group in groups]
+    ests = [make(n) for n in names]
+    if learner is None:
+        outs = [est.update(*d) for est, d in zip(ests, data)]
+    else:
+        first = min(d[0][0] for d in data)
+        ends = first + LEARN_BLOCK * np.arange(1, int((max(d[0][-1] for d in data) - first) // LEARN_BLOCK) + 2)
+        cuts = [np.r_[0, np.searchsorted(d[0], ends, side="right")] for d in data]
+        parts = [[] for _ in data]
+        for block in range(len(ends)):
+            learnt = False
+            for g, d in enumerate(data):
+                a, b = cuts[g][block], cuts[g][block + 1]
+                if b > a:
+                    parts[g].append(ests[g].update(*(v[a:b] for v in d)))
+                    learnt |= bool(learner.update(*(v[a:b] for v in d), cylinders=names[g]))
+            if learnt:
+                for est, n in zip(ests, names):
+                    est.set_k(*learner.k(n))
+        outs = [{key: np.concatenate([p[key] for p in ps]) for key in ps[0]} for ps in parts]
+    estimates: list = [None] * len(logs)
+    for group, o in zip(groups, outs):
         for col, i in enumerate(group):
             estimates[i] = {key: v[:, col] for key, v in o.items()}
     return estimates

@@ -49,6 +49,12 @@ class FlowModel:
     n_points: int = 0
     rms_error_pct: float = float("nan")
     loo_rms_error_pct: float = float("nan")
+    #: what a full stroke of a cylinder with this k reads (``calibration.learning``): its window of
+    #: duration T gives k_s = stroke_k·exp(−stroke_lag/T) (the window runs long by about
+    #: stroke_lag); NaN where the calibration's strokes could not say (no full strokes, or all of
+    #: one duration)
+    stroke_k: float = float("nan")  # m³/s per N^n
+    stroke_lag: float = float("nan")  # s
 
     @property
     def extending(self) -> bool:
@@ -130,6 +136,8 @@ class Calibration:
                 "area_in_m2": d["area_in"], "area_out_m2": d["area_out"], "n_points": d["n_points"],
                 "rms_error_pct": d["rms_error_pct"], "loo_rms_error_pct": d["loo_rms_error_pct"],
             })
+            if np.isfinite(m.stroke_k) and np.isfinite(m.stroke_lag):
+                rows[-1].update({"stroke_k_si": m.stroke_k, "stroke_lag_ms": m.stroke_lag * 1e3})
         meta = {"source": self.source, "created": self.created,
                 "model_form": "Q = k * max(A_in*p_in - A_out*p_out - F, 0)^n (Eqs. 15, 27), SI"}
         meta.update(_delays_table(self.delays))
@@ -161,6 +169,7 @@ class Calibration:
                     exponent_sigma=float(row.get("exponent_sigma", 0.0)), n_points=int(row.get("n_points", 0)),
                     rms_error_pct=float(row.get("rms_error_pct", "nan")),
                     loo_rms_error_pct=float(row.get("loo_rms_error_pct", "nan")),
+                    stroke_k=float(row.get("stroke_k_si", "nan")), stroke_lag=float(row.get("stroke_lag_ms", "nan")) / 1e3,
                 )
             except KeyError as e:
                 raise CalibrationError(f"{path}: model[{i}]: missing field {e.args[0]!r}") from None
@@ -168,6 +177,8 @@ class Calibration:
                 raise CalibrationError(f"{path}: model[{i}]: {e}") from None
             if m.direction not in ("extend", "retract") or not (m.k > 0 and m.area_in > 0 and 0 < m.exponent < 2):
                 raise CalibrationError(f"{path}: model[{i}]: direction, k, areas or exponent out of range")
+            if not (np.isnan(m.stroke_k) or m.stroke_k > 0) or not (np.isnan(m.stroke_lag) or abs(m.stroke_lag) < 10.0):
+                raise CalibrationError(f"{path}: model[{i}]: stroke_k_si or stroke_lag_ms out of range")
             models[(m.pipe, m.direction)] = m
         if not models:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")

@@ -29,7 +29,7 @@ half its level during the move and ends where it falls through it and stays belo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -236,6 +236,44 @@ def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: floa
     return k, force, sigma[0], sigma[1]
 
 
+SPREAD = 0.1  # the least relative spread of 1/T within a cylinder's strokes that tells the window's lag
+
+
+def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float) -> tuple[float, float]:
+    """(stroke_k, stroke_lag) of ``model``'s direction from ``strokes``: what a full stroke of a
+    cylinder with the model's k reads (:attr:`FlowModel.stroke_k`). Each stroke's
+    k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt (V = ``volume``) over its window of
+    duration T; assumed, ln k_s = a_c − stroke_lag/T: the window runs long by a lag the same for
+    every stroke of a direction (on the presets' runs 96 ms extending, 57 ms retracting, about the
+    valve's on-delays), and a_c is the cylinder's. stroke_lag is fitted within each cylinder's
+    strokes (a cylinder's own k does not enter it), stroke_k is exp of the mean a_c (each cylinder
+    once; the strokes of one-cylinder logs are one cylinder's). NaN, NaN unless
+    some cylinder stroked at durations ``SPREAD`` apart."""
+    own = [s for s in strokes if s.direction == model.direction]
+    if len(own) < 2:
+        return np.nan, np.nan
+    y = np.log(volume * _integrals(own, (model.area_in, model.area_out), model.force, model.exponent) ** -1.0)
+    x = np.array([1.0 / float(np.sum(s.dt)) for s in own])
+    groups = [np.array([s.cylinder == c for s in own]) for c in dict.fromkeys(s.cylinder for s in own)]
+    if not any(np.ptp(x[g]) >= SPREAD * x[g].mean() for g in groups):
+        return np.nan, np.nan
+    xc, yc = x.copy(), y.copy()
+    for g in groups:
+        xc[g] -= x[g].mean()
+        yc[g] -= y[g].mean()
+    lag = -float(xc @ yc) / float(xc @ xc)
+    level = np.mean([y[g].mean() + lag * x[g].mean() for g in groups])
+    return float(np.exp(level)), lag
+
+
+def with_stroke_reference(cal: Calibration, strokes: list[FullStroke], stroke: float) -> Calibration:
+    """``cal`` with each model's :attr:`FlowModel.stroke_k` and ``stroke_lag`` from ``strokes``, read
+    with its final F and n (after any refit: the full strokes' own fit of F takes up the lag)."""
+    return replace(cal, models={key: replace(m, **dict(zip(("stroke_k", "stroke_lag"),
+                                                           stroke_reference(strokes, m, stroke * m.area_in))))
+                                for key, m in cal.models.items()})
+
+
 def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibration | None = None,
                    closures: bool = True, delays: dict[str, float] | None = None,
                    per_cylinder: bool = False) -> tuple[Calibration, list[FullStroke]]:
@@ -284,6 +322,7 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
             cal = fit_closures(logs, cal, cyl.stroke, pipe, keep_delays=True)[0]
         except CalibrationError:
             pass  # no closure with both directions: the full strokes' fit stands
+    cal = with_stroke_reference(cal, strokes, cyl.stroke)
     if per_cylinder:
         cal = per_cylinder_calibration(cal, strokes, logs, pipe, matched)
     return cal, strokes
@@ -295,8 +334,6 @@ def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: 
     circuit with its valve matched to the logs' opening dips, whose delays ``cal`` has) each
     cylinder's valve delays from its own dips; without it (a sensor cylinder's delays kept) the
     delays stay the face's."""
-    from dataclasses import replace
-
     cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
     if matched is None:
         return cal

@@ -304,6 +304,16 @@ class StrokeEstimator:
         self.state[:, EK.SIG] = 0.0
         self.state[:, EK.AT_STOP] = (x0 <= 0.0) | (x0 >= self.prm[:, EK.STROKE])
 
+    def set_k(self, extend, retract) -> None:
+        """Give the cylinders new flow coefficients k [m³/s per N^n], (N,) or one for all, per
+        direction: learnt ones (:class:`hydrapos.calibration.learning.StrokeLearner`), from the
+        next sample on. F, the exponents and the rest stay."""
+        for column, name, k in ((EK.K_E, "extend", extend), (EK.K_R, "retract", retract)):
+            k = np.broadcast_to(np.asarray(k, dtype=float), (self.n,))
+            if not (np.isfinite(k) & (k > 0.0)).all():
+                raise HydraposError(f"set_k: every {name} k must be positive and finite")
+            self.prm[:, column] = k
+
     @classmethod
     def from_calibration(cls, calibration: Calibration, stroke: float, pipe: str | None = None,
                          cylinders: Sequence[str | None] | None = None, **kw):

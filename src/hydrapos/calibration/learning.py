@@ -231,12 +231,12 @@ class StrokeLearner:
             else:
                 ref = float(np.median(self.mean[d][learnt] - np.log(self.prior[d][learnt])))
             n_eff = np.minimum(self.count[d], self.memory)
-            spread = learnt & (self.count[d] > 1)
+            spread = learnt & (n_eff > 1)
             # the strokes' scatter about their cylinders' means, pooled (one stroke judges none)
             scatter = float(np.sqrt(np.mean(self.var[d][spread] * n_eff[spread] / (n_eff[spread] - 1)))) if spread.any() else np.nan
             for j in np.flatnonzero(learnt):
                 f = float(np.exp(self.mean[d][j] - ref))
-                out[(self.names[j], self.pipe, d)] = CylinderK(f, f * scatter / np.sqrt(n_eff[j]), int(self.count[d][j]))
+                out[(self.names[j], self.pipe, d)] = CylinderK(f, float(f * scatter / np.sqrt(n_eff[j])), int(self.count[d][j]))
         return out
 
     def k(self, cylinders=None) -> tuple[np.ndarray, np.ndarray]:

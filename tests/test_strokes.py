@@ -120,7 +120,10 @@ def test_calibrate_logs_commands(runs, tmp_path, capsys):
 def test_a_face_log_calibrates_as_its_cylinders_logs_do(runs, tmp_path, capsys):
     """A face's log (the three runs as cylinders A, B, C, their rows interleaved as a logger
     writes them) gives what the three logs give one by one: the same self-calibration (every
-    number of the TOML but its date and source) and the same operating points."""
+    number of the TOML but its date and source) and the same operating points. Except the full
+    strokes' reference (``stroke_reference``): one-cylinder logs are one cylinder's, which stroked
+    at three pressures and so tells the window's lag; the face's three cylinders stroked at one
+    pressure each, and tell none."""
     import json
 
     import pandas as pd
@@ -133,8 +136,9 @@ def test_a_face_log_calibrates_as_its_cylinders_logs_do(runs, tmp_path, capsys):
         code = main(["calibrate", "logs", *args, "--pipe", "DN20", "--self", "-o", str(tmp_path / f"{name}.toml")])
         out, err = capsys.readouterr()
         assert code == 0, err
-        texts.append([line for line in (tmp_path / f"{name}.toml").read_text().splitlines()
-                      if not line.startswith(("created", "source"))])
+        lines = (tmp_path / f"{name}.toml").read_text().splitlines()
+        assert sum(line.startswith(("stroke_k_si", "stroke_lag_ms")) for line in lines) == (0 if name == "face" else 4)
+        texts.append([line for line in lines if not line.startswith(("created", "source", "stroke_k_si", "stroke_lag_ms"))])
         if name == "face":
             assert "face.parquet (cylinder B): " in out  # its full strokes named by cylinder
         code = main(["calibrate", "logs", *args, "--pipe", "DN20", "--json"])

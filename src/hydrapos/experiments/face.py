@@ -57,6 +57,13 @@ def aged_face(n: int = CYLINDERS, seed: int = SEED) -> tuple[Circuit, list[Circu
     return base, circuits, draws
 
 
+def aged_further(circuits: list[Circuit], seed: int, sigma: float = 0.05) -> tuple[list[Circuit], np.ndarray]:
+    """The face after more service: each valve's port coefficient times a further log-normal draw
+    (``sigma``; its response and the friction as they were), and the draws."""
+    factors = np.exp(np.random.default_rng(seed).normal(0.0, sigma, len(circuits)))
+    return [replace(c, valve=replace(c.valve, k=c.valve.k * f)) for c, f in zip(circuits, factors)], factors
+
+
 def names(n: int) -> list[str]:
     """The cylinders' names along the face: 001, 002, ..."""
     return [f"{i + 1:03d}" for i in range(n)]

@@ -199,6 +199,10 @@ def test_the_learner_s_bad_input_is_a_clear_error(face):
     with pytest.raises(CalibrationError, match="cylinder 'Z'"):
         learner.update(t, np.zeros(4), np.zeros(4), np.zeros(4), cylinders=["Z"])
     learner.update(t, np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3)))
+    cmd = np.zeros((4, 3))
+    cmd[2, 1] = np.nan
+    with pytest.raises(CalibrationError, match=r"valve_cmd of cylinder B, sample 6 .*: nan is not -1, 0 or \+1"):
+        learner.update(t + 2e-3, cmd, np.zeros((4, 3)), np.zeros((4, 3)))
     with pytest.raises(CalibrationError, match="sample 4 .*time must strictly increase"):
         learner.update(t + 1e-3, np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3)))
     est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=3)

@@ -41,6 +41,24 @@ from hydrapos.calibration.strokes import HOLD, _flow_window
 MEMORY = 8  # full strokes of a direction a cylinder's k is a mean over (exponential)
 
 
+class _Segment:
+    """The chunks of the columns ``cols`` that moved through them together: one copy per chunk,
+    not one per column (a face's moving cylinders at 10 ms chunks), each column's row read out
+    when its move ends."""
+
+    def __init__(self, cols: np.ndarray):
+        self.cols = cols
+        self.parts: list | None = []  # (time (m,), p_in (m, k), p_out (m, k)) per chunk
+        self.arrays = None
+
+    def close(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The chunks as one time (M,) and one p_in, p_out (M, k); no more chunks after."""
+        if self.arrays is None:
+            self.arrays = tuple(np.concatenate(a) for a in zip(*self.parts))
+            self.parts = None
+        return self.arrays
+
+
 class StrokeLearner:
     """Per cylinder and direction, k from its full strokes as the readings come (module docstring).
 
@@ -85,6 +103,9 @@ class StrokeLearner:
         self.last_stop = np.zeros(n) if at_stop is None else np.broadcast_to(np.asarray(at_stop, float), (n,)).copy()
         self.moves: dict[int, dict] = {}  # column -> the move it is in: its samples so far, its direction, the hold level
         self.seen = np.zeros(n, dtype=np.int64)  # samples so far, per cylinder
+        self.in_step = True  # every cylinder fed together so far (one count)
+        self.moving = np.zeros(n, dtype=bool)  # in a move (one of ``moves``)
+        self.segment: _Segment | None = None  # the open segment of the columns moving together
         self.t_last = np.full(n, np.nan)
         # per direction and cylinder: strokes learnt, the running mean of ln k_s and its running variance
         self.count = {d: np.zeros(n, dtype=np.int64) for d in self.models}
@@ -116,17 +137,39 @@ class StrokeLearner:
             raise CalibrationError(f"sample {self.seen[cols].max() + bad[0]} (counting from 0): time {time[bad[0]]:g} s "
                                    "does not follow the one before; time must strictly increase")
         new = []
-        changed = (cmd != np.r_[self.cmd[cols][None, :], cmd[:-1]]).any(axis=0)
+        changed = (cmd[0] != self.cmd[cols]) | (cmd[1:] != cmd[:-1]).any(axis=0)
+        # a command other than -1, 0, +1 (NaN too) always shows as a change: checked there, before any is taken
+        c = cmd[:, changed]
+        wrong = np.argwhere((c != -1.0) & (c != 0.0) & (c != 1.0))
+        if len(wrong):
+            i, col = wrong[0]
+            j = cols[np.flatnonzero(changed)[col]]
+            raise CalibrationError(f"valve_cmd of cylinder {self.names[j]}, sample {self.seen[j] + i} (counting "
+                                   f"from 0): {c[i, col]:g} is not -1, 0 or +1")
         for i in np.flatnonzero(changed):  # a command changes in the chunk: its runs one by one
             new += self._column(cols[i], time, cmd[:, i], pin[:, i], pout[:, i])
-        for i in np.flatnonzero(~changed):
-            if cols[i] in self.moves:  # a move goes on through the chunk
-                self._extend(cols[i], time, pin[:, i], pout[:, i])
+        going = np.flatnonzero(~changed & self.moving[cols])  # a move goes on through the chunk
+        seg = self.segment
+        if len(going):  # their samples into the segment of the columns moving together, at once
+            if seg is None or not np.array_equal(seg.cols, cols[going]):
+                if seg is not None:
+                    seg.close()
+                seg = self.segment = _Segment(cols[going])
+                for r, j in enumerate(seg.cols):
+                    self.moves[j]["pieces"].append((seg, r))
+            seg.parts.append((time, pin[:, going], pout[:, going]))
+        elif seg is not None:
+            seg.close()
+            self.segment = None
         resting = ~changed & (self.cmd[cols] == 0.0)
         self.rest[cols[resting]] += m
         k = max(m - self.hold, 0)  # the last HOLD of the chunk into the ring, each column at its own count
-        rows = (self.seen[cols][None, :] + np.arange(k, m)[:, None]) % self.hold
-        self.ring[rows, cols[None, :]] = pin[k:]  # every column (a moving one's rows are never read as rest)
+        if cylinders is None and self.in_step:  # every column at one count: one row per sample
+            self.ring[(self.seen[0] + np.arange(k, m)) % self.hold] = pin[k:]
+        else:
+            rows = (self.seen[cols][None, :] + np.arange(k, m)[:, None]) % self.hold
+            self.ring[rows, cols[None, :]] = pin[k:]  # (a moving column's rows are never read as rest)
+            self.in_step = False
         self.seen[cols] += m
         self.t_last[cols] = time[-1]
         self.cmd[cols] = cmd[-1]
@@ -140,16 +183,14 @@ class StrokeLearner:
         return np.array([index[str(c)] for c in cylinders], dtype=np.int64)
 
     def _extend(self, j, time, pin, pout):
-        mv = self.moves[j]
-        mv["time"].append(time)
-        mv["p_in"].append(pin)
-        mv["p_out"].append(pout)
+        """Samples of column j's move from a chunk of its own (where its command changed)."""
+        self.moves[j]["pieces"].append((None, (time, pin, pout)))
 
     def _column(self, j, time, cmd, pin, pout) -> list:
         """A column whose command changes within the chunk, run by run."""
         out = []
-        edges = np.flatnonzero(cmd != np.r_[self.cmd[j], cmd[:-1]])
-        bounds = np.r_[0, edges, len(cmd)]
+        edges = np.flatnonzero(cmd[1:] != cmd[:-1]) + 1
+        bounds = [0, *edges.tolist(), len(cmd)]
         for a, b in zip(bounds[:-1], bounds[1:]):
             if a == b:
                 continue
@@ -175,21 +216,31 @@ class StrokeLearner:
         if start > 0 and self.rest[j] >= min(self.hold, start):
             lo = max(start - self.hold, 0)
             older = np.arange(lo, min(start, seen)) % self.hold  # rows of the ring: the chunks before
-            values = np.r_[self.ring[older, j], pin[max(lo - seen, 0):a]]
+            values = np.concatenate((self.ring[older, j], pin[max(lo - seen, 0):a]))
             before = float(np.nanmedian(values)) if np.isfinite(values).any() else np.nan
         self.rest[j] = 0
         t_prev = time[a - 1] if a > 0 else self.t_last[j]
-        self.moves[j] = {"direction": float(direction), "before": before, "time": [np.array([t_prev])],
-                         "p_in": [], "p_out": []}
+        self.moving[j] = True
+        self.moves[j] = {"direction": float(direction), "before": before,
+                         "pieces": [(None, (np.array([t_prev]), np.empty(0), np.empty(0)))]}
 
     def _end_move(self, j) -> list:
         """The move column j was in has ended: its full stroke, if it was one."""
         mv = self.moves.pop(j, None)
         if mv is None:
             return []
+        self.moving[j] = False
         direction = mv["direction"]
-        t_all = np.concatenate(mv["time"])  # the sample before the move, then the move's
-        pin, pout = np.concatenate(mv["p_in"]), np.concatenate(mv["p_out"])
+        pieces = []  # (time, p_in, p_out) of the move's stretches, in order
+        for seg, piece in mv["pieces"]:
+            if seg is None:
+                pieces.append(piece)
+            else:  # the move's row of a segment of columns that moved together
+                if seg is self.segment:
+                    self.segment = None  # (closed now; the others still moving start a new one)
+                time, pin, pout = seg.close()
+                pieces.append((time, pin[:, piece], pout[:, piece]))
+        t_all, pin, pout = (np.concatenate(a) for a in zip(*pieces))  # the time before the move, then the move's
         window = _flow_window(t_all[1:], pin, 0, len(pin), mv["before"], self.rate) if np.isfinite(mv["before"]) else None
         full = window is not None and self.last_stop[j] == -direction
         self.last_stop[j] = direction if window is not None else 0.0

@@ -10,7 +10,8 @@ Prints:
   ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
   10 ms chunks (with and without the load observer) and one sample per call (a closed loop's
-  way) as the share of one core;
+  way) as the share of one core, and the stroke learner beside it (``StrokeLearner``, 10 ms
+  chunks: the face's moves as they are, one cylinder in ten moving, none);
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals; no load, an unknown 20 kN
   load, and a load that changes between 0 and 20 kN during the run): the stroke error's worst
@@ -40,6 +41,7 @@ import numpy as np
 from numba import njit
 
 from hydrapos.calibration.delays import identify_delays
+from hydrapos.calibration.learning import StrokeLearner
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.control.compare import delay_logs, self_calibration_logs
@@ -163,6 +165,15 @@ def speed(cal, circuit):
             walls.append(time.perf_counter() - t0)
         return n * m / statistics.median(walls)
 
+    def learning(cmd, p_in, p_out):
+        """The share of one core that ``StrokeLearner.update`` takes beside the estimator, in 10 ms
+        chunks at 2 kHz over the face's 10 s (a fresh learner)."""
+        learner = StrokeLearner(cal, "DN20", [f"{j:04d}" for j in range(n)], 0.9, 2000.0)
+        t0 = time.perf_counter()
+        for k in range(0, m, 20):
+            learner.update(t[k:k + 20], cmd[k:k + 20], p_in[k:k + 20], p_out[k:k + 20])
+        return (time.perf_counter() - t0) / (m * 5e-4)
+
     for label, make in (("synthetic", lambda: synthetic_face(n, m)), ("simulated", lambda: simulated_face(circuit, n, m))):
         cmd, p_in, p_out = make()
         StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n).update(t[:10], cmd[:10], p_in[:10], p_out[:10])
@@ -185,16 +196,22 @@ def speed(cal, circuit):
         share = streaming(t, cmd, p_in, p_out, 20)  # 10 ms chunks at 2 kHz
         per_sample = streaming(t[:4000], cmd, p_in, p_out, 1)  # a closed loop's way, for 2 s of the face
         observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
+        # the learner: every cylinder's moves as they are, one in ten of them moving (the others at
+        # rest, as a face's supports advance a few at a time), and none moving
+        tenth = np.where(np.arange(n) % 10 == 0, cmd, 0.0)
+        learn = [learning(c, p_in, p_out) for c in (cmd, tenth, np.zeros_like(cmd))]
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s (in 1 s blocks into reused outputs {in_blocks:.3g}), through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
               f"in 10 ms chunks {100 * share:.1f} % of one core ({100 * observed:.1f} % with the load observer), one "
-              f"sample per call (a closed loop) {100 * per_sample:.1f} %")
+              f"sample per call (a closed loop) {100 * per_sample:.1f} %; the stroke learner beside it in 10 ms chunks "
+              f"{100 * learn[0]:.1f} % (one in ten cylinders moving {100 * learn[1]:.1f} %, none {100 * learn[2]:.1f} %)")
         figures[label] = {"batch_samples_per_s": batch, "batch_blocks_samples_per_s": in_blocks,
                           "batch_by_cylinder_samples_per_s": by_cylinder,
                           "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
                           "streaming_core_share": share, "streaming_observer_core_share": observed,
-                          "streaming_per_sample_core_share": per_sample}
+                          "streaming_per_sample_core_share": per_sample,
+                          "learner_core_share": dict(zip(("as_is", "one_in_ten_moving", "none_moving"), learn))}
     return figures
 
 

@@ -8,8 +8,10 @@ volume, so it gives its cylinder's k as ``calibration.strokes`` does,
     k_s = stroke · A_in / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt,
 
 with the face's F and n over the stroke's window (duration T). :class:`StrokeLearner` takes the
-readings as the estimator does, a chunk of samples (M, N) at a time, keeps of each cylinder only
-the last ``HOLD`` of rest and the move it is in, and after each full stroke updates that
+readings as the estimator does, a chunk of samples (M, N) at a time, and finds each move's window
+sample by sample in a compiled loop (the same sums as ``full_strokes`` over the whole move, so the
+same window and k_s), keeping of each cylinder only its last ``HOLD`` of rest and the first
+``SETTLE + LEVEL`` of the move it is in (where the move's level is read); after each full stroke it updates that
 cylinder's running mean of ln k_s + lag/T over its last ``memory`` strokes of that direction (an
 exponential mean: a valve that keeps ageing is followed, a stroke's noise averaged). The window
 runs long by about a fixed lag (:func:`calibration.strokes.stroke_reference`), so a stroke's k_s
@@ -34,29 +36,159 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from numba import njit
 
 from hydrapos.calibration.model import Calibration, CalibrationError, CylinderK
-from hydrapos.calibration.strokes import HOLD, _flow_window
+from hydrapos.calibration.strokes import BELOW, HOLD, LEVEL, MEAN, SETTLE
 
 MEMORY = 8  # full strokes of a direction a cylinder's k is a mean over (exponential)
 
+# a cylinder's state (columns of StrokeLearner.state)
+(CMD, REST, SEEN, T_PREV, MOVING, DIR, BEFORE, T0, K, PHASE, HALF, START, I_FLOW, I_AT, RUN, T_START, T_AT,
+ C_SUM, LAST_STOP, T_MOVE, N_STATE) = range(21)
+# PHASE: 0 reading the level (the move's first SETTLE + LEVEL), 1 looking for the start and the stop,
+# 2 the stop found (the window closed), -1 no window (no level, a level too small, no hold before)
 
-class _Segment:
-    """The chunks of the columns ``cols`` that moved through them together: one copy per chunk,
-    not one per column (a face's moving cylinders at 10 ms chunks), each column's row read out
-    when its move ends."""
 
-    def __init__(self, cols: np.ndarray):
-        self.cols = cols
-        self.parts: list | None = []  # (time (m,), p_in (m, k), p_out (m, k)) per chunk
-        self.arrays = None
+@njit(cache=True)
+def _nanmedian(values):
+    v = values[~np.isnan(values)]
+    return np.median(v) if v.size else np.nan
 
-    def close(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The chunks as one time (M,) and one p_in, p_out (M, k); no more chunks after."""
-        if self.arrays is None:
-            self.arrays = tuple(np.concatenate(a) for a in zip(*self.parts))
-            self.parts = None
-        return self.arrays
+
+@njit(cache=True)
+def _level(st, d_buf, t_buf, min_count):
+    """The move's level and its half at the end of the level window (``_flow_window``'s, sample by
+    sample): the median drop over SETTLE < t <= SETTLE + LEVEL, and the start if it came already."""
+    k = int(st[K])
+    inside = (t_buf[:k] > SETTLE) & (t_buf[:k] <= SETTLE + LEVEL)
+    level = _nanmedian(d_buf[:k][inside]) if inside.sum() >= min_count else np.nan
+    if not level > 0.05e6:
+        st[PHASE] = -1.0
+        return
+    st[PHASE], st[HALF] = 1.0, 0.5 * level
+    for i in range(k):
+        if d_buf[i] >= st[HALF]:
+            st[START] = i
+            break
+
+
+@njit(cache=True)
+def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_buf, models, rate):
+    """Every column ``cols[c]`` of a chunk through its cylinder's state, sample by sample: the flow
+    window of each move as ``strokes._flow_window`` finds it in a whole move, and the integral of
+    max(A_in·p_in − A_out·p_out − F, 0)^n dt over it (``models``: rows extend, retract of
+    A_in, A_out, F, n). Returns the first bad command's (sample, column) or (-1, -1), and the
+    moves that ended with a window: rows (column, direction, end time, integral, duration,
+    the cylinder's stop before the move)."""
+    m, n = cmd.shape
+    ends = 0
+    for c in range(n):  # a command other than -1, 0, +1 (NaN too) before any sample is taken
+        last = state[cols[c], CMD]
+        for i in range(m):
+            u = cmd[i, c]
+            if u != -1.0 and u != 0.0 and u != 1.0:
+                return i, c, np.empty((0, 6))
+            if u != last:
+                ends += 1
+                last = u
+    out = np.empty((ends, 6))
+    found = 0
+    hold = ring.shape[1]
+    width = c_ring.shape[1] - 1  # the running mean's samples (MEAN)
+    run_need = int(BELOW * rate)
+    min_count = int(0.1 * rate)
+    cap = d_buf.shape[1]
+    for c in range(n):
+        j = cols[c]
+        st = state[j]
+        # in locals what every sample touches (a cylinder at rest touches nothing else)
+        last, rest, t_prev, moving, seen = st[CMD], st[REST], st[T_PREV], st[MOVING] > 0.0, int(st[SEEN])
+        pos = seen % hold  # the ring's place of this sample
+        for i in range(m):
+            t, u, pi = time[i], cmd[i, c], p_in[i, c]
+            if u == last and not moving:
+                rest += 1.0
+                ring[j, pos] = pi
+                pos = pos + 1 if pos + 1 < hold else 0
+                t_prev = t
+                continue
+            if u != last:
+                if moving:  # the move ends: its window, if it closed
+                    window = st[PHASE] == 2.0 and st[START] >= 0.0
+                    if window:
+                        out[found, 0], out[found, 1], out[found, 2] = j, st[DIR], st[T_AT]
+                        out[found, 3], out[found, 4], out[found, 5] = st[I_AT], st[T_AT] - st[T_START], st[LAST_STOP]
+                        found += 1
+                    st[LAST_STOP] = st[DIR] if window else 0.0
+                    moving = False
+                if u != 0.0:  # a move starts: the supply at rest before it, as full_strokes reads it
+                    start = seen + i
+                    before = np.nan
+                    if start > 0 and rest >= min(hold, start):
+                        lo = max(start - hold, 0)
+                        rows = np.empty(start - lo)
+                        for r in range(lo, start):
+                            rows[r - lo] = ring[j, r % hold]
+                        before = _nanmedian(rows)
+                    moving = True
+                    st[DIR], st[BEFORE], st[T0], st[K], st[T_MOVE] = u, before, t, 0.0, t_prev
+                    st[PHASE] = 0.0 if before == before else -1.0
+                    st[START], st[I_FLOW], st[RUN], st[C_SUM] = -1.0, 0.0, 0.0, 0.0
+                    c_ring[j, 0] = 0.0
+                rest = 0.0
+                last = u
+            if moving:
+                k = int(st[K])
+                # the drop from the rest level: p_in's running mean over the move's last MEAN (fewer at
+                # its start), the same sums as moving_average's cumulative one
+                st[C_SUM] += pi
+                c_ring[j, (k + 1) % (width + 1)] = st[C_SUM]
+                lo = max(k + 1 - width, 0)
+                mean = (st[C_SUM] - c_ring[j, lo % (width + 1)]) / (k + 1 - lo)
+                d = st[BEFORE] - mean
+                dir_row = 0 if st[DIR] > 0.0 else 1
+                a_in, a_out, force, expo = models[dir_row, 0], models[dir_row, 1], models[dir_row, 2], models[dir_row, 3]
+                drive = max(a_in * pi - a_out * p_out[i, c] - force, 0.0)
+                q = drive ** expo * (t - t_prev)
+                if q != q:
+                    q = 0.0  # (as nansum)
+                tk = t - st[T0]
+                if st[PHASE] == 0.0 and tk > SETTLE + LEVEL:
+                    _level(st, d_buf[j], t_buf[j], min_count)
+                    if st[START] >= 0.0:  # the flow from the start so far
+                        total = 0.0
+                        for r in range(int(st[START]), k):
+                            total += q_buf[j, r]
+                        st[I_FLOW] = total
+                        r = int(st[START])
+                        st[T_START] = st[T0] + t_buf[j, r - 1] if r > 0 else st[T_MOVE]  # the sample's before it
+                if st[PHASE] == 0.0:
+                    if k < cap:
+                        d_buf[j, k], t_buf[j, k], q_buf[j, k] = d, tk, q
+                    else:
+                        st[PHASE] = -1.0  # samples faster than the rate said
+                elif st[PHASE] == 1.0:
+                    if st[START] < 0.0 and d >= st[HALF]:
+                        st[START], st[I_FLOW], st[T_START] = k, 0.0, t_prev
+                    if d < st[HALF]:
+                        if st[RUN] == 0.0:
+                            st[I_AT], st[T_AT] = st[I_FLOW], t_prev
+                        st[RUN] += 1.0
+                        if st[RUN] >= run_need:
+                            st[PHASE] = 2.0 if st[START] >= 0.0 else -1.0
+                    else:
+                        st[RUN] = 0.0
+                    if st[START] >= 0.0:
+                        st[I_FLOW] += q
+                st[K] = k + 1
+            else:
+                rest += 1.0
+            ring[j, pos] = pi
+            pos = pos + 1 if pos + 1 < hold else 0
+            t_prev = t
+        st[CMD], st[REST], st[T_PREV], st[MOVING], st[SEEN] = last, rest, t_prev, 1.0 if moving else 0.0, seen + m
+    return -1, -1, out[:found]
 
 
 class StrokeLearner:
@@ -89,6 +221,8 @@ class StrokeLearner:
             raise CalibrationError("each cylinder of the learner needs a name of its own")
         if memory < 1:
             raise CalibrationError(f"memory {memory}: at least one stroke")
+        if not sample_rate > 0:
+            raise CalibrationError(f"sample rate {sample_rate}: must be positive")
         n = len(self.names)
         self.calibration, self.memory, self.rate = calibration, int(memory), float(sample_rate)
         self.models = {d: calibration.model(pipe, d) for d in ("extend", "retract")}
@@ -96,18 +230,17 @@ class StrokeLearner:
         self.volume = {d: stroke * m.area_in for d, m in self.models.items()}
         self.prior = {d: np.array([calibration.model(pipe, d, c).k / m.k for c in self.names])
                       for d, m in self.models.items()}
-        self.hold = max(1, int(HOLD * self.rate))
-        self.ring = np.full((self.hold, n), np.nan)  # the last HOLD of p_in, every cylinder (a sample's row: its index mod hold)
-        self.rest = np.zeros(n, dtype=np.int64)  # samples at rest (command 0) up to the last one
-        self.cmd = np.zeros(n)
-        self.last_stop = np.zeros(n) if at_stop is None else np.broadcast_to(np.asarray(at_stop, float), (n,)).copy()
-        self.moves: dict[int, dict] = {}  # column -> the move it is in: its samples so far, its direction, the hold level
-        self.seen = np.zeros(n, dtype=np.int64)  # samples so far, per cylinder
-        self.in_step = True  # every cylinder fed together so far (one count)
-        self.moving = np.zeros(n, dtype=bool)  # in a move (one of ``moves``)
-        self.segment: _Segment | None = None  # the open segment of the columns moving together
-        self.t_last = np.full(n, np.nan)
-        # per direction and cylinder: strokes learnt, the running mean of ln k_s and its running variance
+        self._models = np.array([[m.area_in, m.area_out, m.force, m.exponent] for m in self.models.values()])
+        self.state = np.zeros((n, N_STATE))
+        self.state[:, T_PREV] = np.nan
+        self.state[:, LAST_STOP] = 0.0 if at_stop is None else np.broadcast_to(np.asarray(at_stop, float), (n,))
+        # each cylinder's last HOLD of p_in (a sample's row: its count mod HOLD), the running mean's
+        # cumulative sums, and a move's first SETTLE + LEVEL of drops, times and flow integrands
+        self.ring = np.full((n, max(1, int(HOLD * self.rate))), np.nan)
+        self.c_ring = np.zeros((n, max(1, int(MEAN * self.rate)) + 1))
+        cap = int((SETTLE + LEVEL) * self.rate * 1.01) + 2
+        self.d_buf, self.t_buf, self.q_buf = np.zeros((n, cap)), np.zeros((n, cap)), np.zeros((n, cap))
+        # per direction and cylinder: strokes learnt, the running mean of ln k_s + lag/T and its running variance
         self.count = {d: np.zeros(n, dtype=np.int64) for d in self.models}
         self.mean = {d: np.zeros(n) for d in self.models}
         self.var = {d: np.zeros(n) for d in self.models}
@@ -120,7 +253,7 @@ class StrokeLearner:
         their own is fed axis by axis). Returns the full strokes that ended in it, each
         (cylinder, direction, end time [s], k_s, the window's duration T [s])."""
         cols = np.arange(len(self.names)) if cylinders is None else self._columns(cylinders)
-        time = np.asarray(time, dtype=float)
+        time = np.ascontiguousarray(time, dtype=float)
         m, n = len(time), len(cols)
         arrays = []
         for name, a in (("valve_cmd", valve_cmd), ("p_in", p_in), ("p_out", p_out)):
@@ -128,51 +261,29 @@ class StrokeLearner:
             if not (a.shape == (m, n) or (n == 1 and a.shape == (m,))):
                 raise CalibrationError(f"{name}: expected shape ({m}, {n}) (samples, cylinders), got {a.shape}")
             arrays.append(a.reshape(m, n))
-        cmd, pin, pout = arrays
         if m == 0 or n == 0:
             return []
-        last = self.t_last[cols]
-        bad = np.flatnonzero(~(np.diff(time, prepend=np.max(last) if np.isfinite(last).any() else -np.inf) > 0.0))
+        last = self.state[cols, T_PREV]
+        bad = np.flatnonzero(~(np.diff(time, prepend=np.nanmax(last) if np.isfinite(last).any() else -np.inf) > 0.0))
         if len(bad):
-            raise CalibrationError(f"sample {self.seen[cols].max() + bad[0]} (counting from 0): time {time[bad[0]]:g} s "
-                                   "does not follow the one before; time must strictly increase")
+            raise CalibrationError(f"sample {int(self.state[cols, SEEN].max()) + bad[0]} (counting from 0): time "
+                                   f"{time[bad[0]]:g} s does not follow the one before; time must strictly increase")
+        i, c, rows = _chunk(time, *arrays, cols, self.state, self.ring, self.c_ring, self.d_buf, self.t_buf, self.q_buf,
+                            self._models, self.rate)
+        if i >= 0:
+            j = cols[c]
+            raise CalibrationError(f"valve_cmd of cylinder {self.names[j]}, sample {int(self.state[j, SEEN]) + i} "
+                                   f"(counting from 0): {arrays[0][i, c]:g} is not -1, 0 or +1")
         new = []
-        changed = (cmd[0] != self.cmd[cols]) | (cmd[1:] != cmd[:-1]).any(axis=0)
-        # a command other than -1, 0, +1 (NaN too) always shows as a change: checked there, before any is taken
-        c = cmd[:, changed]
-        wrong = np.argwhere((c != -1.0) & (c != 0.0) & (c != 1.0))
-        if len(wrong):
-            i, col = wrong[0]
-            j = cols[np.flatnonzero(changed)[col]]
-            raise CalibrationError(f"valve_cmd of cylinder {self.names[j]}, sample {self.seen[j] + i} (counting "
-                                   f"from 0): {c[i, col]:g} is not -1, 0 or +1")
-        for i in np.flatnonzero(changed):  # a command changes in the chunk: its runs one by one
-            new += self._column(cols[i], time, cmd[:, i], pin[:, i], pout[:, i])
-        going = np.flatnonzero(~changed & self.moving[cols])  # a move goes on through the chunk
-        seg = self.segment
-        if len(going):  # their samples into the segment of the columns moving together, at once
-            if seg is None or not np.array_equal(seg.cols, cols[going]):
-                if seg is not None:
-                    seg.close()
-                seg = self.segment = _Segment(cols[going])
-                for r, j in enumerate(seg.cols):
-                    self.moves[j]["pieces"].append((seg, r))
-            seg.parts.append((time, pin[:, going], pout[:, going]))
-        elif seg is not None:
-            seg.close()
-            self.segment = None
-        resting = ~changed & (self.cmd[cols] == 0.0)
-        self.rest[cols[resting]] += m
-        k = max(m - self.hold, 0)  # the last HOLD of the chunk into the ring, each column at its own count
-        if cylinders is None and self.in_step:  # every column at one count: one row per sample
-            self.ring[(self.seen[0] + np.arange(k, m)) % self.hold] = pin[k:]
-        else:
-            rows = (self.seen[cols][None, :] + np.arange(k, m)[:, None]) % self.hold
-            self.ring[rows, cols[None, :]] = pin[k:]  # (a moving column's rows are never read as rest)
-            self.in_step = False
-        self.seen[cols] += m
-        self.t_last[cols] = time[-1]
-        self.cmd[cols] = cmd[-1]
+        for j, direction, end, integral, duration, before in rows:
+            if before != -direction or not integral > 0.0:  # not from the other stop: no full stroke
+                continue
+            j, d = int(j), ("extend" if direction > 0 else "retract")
+            k_s = self.volume[d] / integral
+            lag = self.models[d].stroke_lag
+            self._learn(j, d, np.log(k_s) + (lag / duration if np.isfinite(lag) else 0.0))
+            new.append((self.names[j], d, float(end), float(k_s), float(duration)))
+        self.strokes += new
         return new
 
     def _columns(self, cylinders) -> np.ndarray:
@@ -181,84 +292,6 @@ class StrokeLearner:
         if unknown:
             raise CalibrationError(f"cylinder {unknown[0]!r}: not one of the learner's ({', '.join(self.names)})")
         return np.array([index[str(c)] for c in cylinders], dtype=np.int64)
-
-    def _extend(self, j, time, pin, pout):
-        """Samples of column j's move from a chunk of its own (where its command changed)."""
-        self.moves[j]["pieces"].append((None, (time, pin, pout)))
-
-    def _column(self, j, time, cmd, pin, pout) -> list:
-        """A column whose command changes within the chunk, run by run."""
-        out = []
-        edges = np.flatnonzero(cmd[1:] != cmd[:-1]) + 1
-        bounds = [0, *edges.tolist(), len(cmd)]
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            if a == b:
-                continue
-            if a > 0 or cmd[0] != self.cmd[j]:  # a new run starts at a: the one before ends
-                out += self._end_move(j)
-                if cmd[a] != 0.0:
-                    self._start_move(j, a, time, cmd[a], pin)
-                else:
-                    self.rest[j] = 0
-            if cmd[a] != 0.0:
-                self._extend(j, time[a:b], pin[a:b], pout[a:b])
-            else:
-                self.rest[j] += b - a
-            self.cmd[j] = cmd[a]
-        return out
-
-    def _start_move(self, j, a, time, direction, pin):
-        """A move of column j starts at the chunk's sample a: its hold level from the rest before it
-        (the median of the last ``HOLD`` of p_in, as ``full_strokes`` reads it; NaN without one)."""
-        seen = self.seen[j]
-        start = seen + a  # the move's first sample, counted from the column's first
-        before = np.nan
-        if start > 0 and self.rest[j] >= min(self.hold, start):
-            lo = max(start - self.hold, 0)
-            older = np.arange(lo, min(start, seen)) % self.hold  # rows of the ring: the chunks before
-            values = np.concatenate((self.ring[older, j], pin[max(lo - seen, 0):a]))
-            before = float(np.nanmedian(values)) if np.isfinite(values).any() else np.nan
-        self.rest[j] = 0
-        t_prev = time[a - 1] if a > 0 else self.t_last[j]
-        self.moving[j] = True
-        self.moves[j] = {"direction": float(direction), "before": before,
-                         "pieces": [(None, (np.array([t_prev]), np.empty(0), np.empty(0)))]}
-
-    def _end_move(self, j) -> list:
-        """The move column j was in has ended: its full stroke, if it was one."""
-        mv = self.moves.pop(j, None)
-        if mv is None:
-            return []
-        self.moving[j] = False
-        direction = mv["direction"]
-        pieces = []  # (time, p_in, p_out) of the move's stretches, in order
-        for seg, piece in mv["pieces"]:
-            if seg is None:
-                pieces.append(piece)
-            else:  # the move's row of a segment of columns that moved together
-                if seg is self.segment:
-                    self.segment = None  # (closed now; the others still moving start a new one)
-                time, pin, pout = seg.close()
-                pieces.append((time, pin[:, piece], pout[:, piece]))
-        t_all, pin, pout = (np.concatenate(a) for a in zip(*pieces))  # the time before the move, then the move's
-        window = _flow_window(t_all[1:], pin, 0, len(pin), mv["before"], self.rate) if np.isfinite(mv["before"]) else None
-        full = window is not None and self.last_stop[j] == -direction
-        self.last_stop[j] = direction if window is not None else 0.0
-        if not full:
-            return []
-        start, stop = window
-        d = "extend" if direction > 0 else "retract"
-        mdl = self.models[d]
-        drive = np.maximum(mdl.area_in * pin[start:stop] - mdl.area_out * pout[start:stop] - mdl.force, 0.0)
-        integral = float(np.nansum(drive ** mdl.exponent * np.diff(t_all[start:stop + 1])))
-        if not integral > 0.0:
-            return []
-        k_s = self.volume[d] / integral
-        duration = float(t_all[stop] - t_all[start])
-        self._learn(j, d, np.log(k_s) + (mdl.stroke_lag / duration if np.isfinite(mdl.stroke_lag) else 0.0))
-        stroke = (self.names[j], d, float(t_all[stop]), k_s, duration)
-        self.strokes.append(stroke)
-        return [stroke]
 
     def _learn(self, j, d, value):
         """One more stroke's ln k_s into the cylinder's running mean and variance."""

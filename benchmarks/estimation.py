@@ -168,7 +168,9 @@ def speed(cal, circuit):
     def learning(cmd, p_in, p_out):
         """The share of one core that ``StrokeLearner.update`` takes beside the estimator, in 10 ms
         chunks at 2 kHz over the face's 10 s (a fresh learner)."""
-        learner = StrokeLearner(cal, "DN20", [f"{j:04d}" for j in range(n)], 0.9, 2000.0)
+        names = [f"{j:04d}" for j in range(n)]
+        StrokeLearner(cal, "DN20", names, 0.9, 2000.0).update(t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled first
+        learner = StrokeLearner(cal, "DN20", names, 0.9, 2000.0)
         t0 = time.perf_counter()
         for k in range(0, m, 20):
             learner.update(t[k:k + 20], cmd[k:k + 20], p_in[k:k + 20], p_out[k:k + 20])

@@ -35,21 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.calibration.learning import StrokeLearner
 from hydrapos.calibration.strokes import self_calibrate
 from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
-from hydrapos.estimation import StrokeEstimator
-from hydrapos.experiments.face import (CAL_RUNS, CALIBRATE, CYLINDERS, SEED, UNSEEN, UNSEEN_RUNS, aged_face,
-                                      aged_further, flow_ratios)
+from hydrapos.experiments.face import (BANDS, CYLINDERS, SEED, WORK, aged_face, aged_further, calibration_logs,
+                                      flow_ratios, learn_at_work, unseen_errors)
 from hydrapos.experiments.face import names as cylinder_names
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
-BANDS = {"5-10 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p < 10e6],
-         "10-31.5 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p >= 10e6]}  # rows of the unseen runs
-WORK_MPA = 18.0  # the supply of the day of work a face learns from after more service
 MOVES = ((0.2, 0.7), (0.7, 0.25))  # m: (start, target) of the closed loop's extension and retraction
 CONTROL_MPA = (9.0, 18.0, 30.0)
 
@@ -73,8 +68,7 @@ def main(argv=None):
     base, circuits, draws = aged_face(args.cylinders, args.seed)
     names = cylinder_names(args.cylinders)
     t0 = time.perf_counter()
-    logs = [replace(r.as_log(f"face-{p / 1e6:.0f}MPa", displacement=False), cylinder=c)
-            for p, seed in CAL_RUNS for c, r in zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
+    logs = calibration_logs(circuits)
     t_sim = time.perf_counter() - t0
     cal, strokes = self_calibrate(logs, base, "DN20", per_cylinder=True)
     t_cal = time.perf_counter() - t0 - t_sim
@@ -100,7 +94,7 @@ def main(argv=None):
           f"{1e3 * np.nanmin(dips):.1f}-{1e3 * np.nanmax(dips):.1f} ms, a line in the response within "
           f"{1e3 * np.nanmax(np.abs(np.polyval(fit, response) - dips)):.1f} ms")
 
-    worst = worst_errors(circuits, names, calibrations, base.cylinder.stroke)
+    worst = unseen_errors(circuits, calibrations, base.cylinder.stroke)
     print("  each cylinder's worst stroke error on the unseen runs (mm), over the cylinders: median / p95 / worst")
     for label, w in worst.items():
         cells = []
@@ -123,42 +117,26 @@ def main(argv=None):
         args.json.write_text(json.dumps(figures, indent=2))
 
 
-def worst_errors(circuits, names, calibrations, stroke) -> dict[str, np.ndarray]:
-    """Each cylinder's worst stroke error [mm] on the unseen runs, (runs, cylinders), per calibration."""
-    worst = {label: np.zeros((len(UNSEEN_RUNS), len(names))) for label in calibrations}
-    for i, (p, seed) in enumerate(UNSEEN_RUNS):
-        for j, (c, r) in enumerate(zip(names, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
-            log = r.as_log("unseen", displacement=False)
-            for label, calibration in calibrations.items():
-                est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
-                x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
-                worst[label][i, j] = 1e3 * np.max(np.abs(x - r.true["x"]))
-    return worst
-
-
 def in_service(base, circuits, names, cal, seed) -> dict:
     """The face after more service (every valve's k times a further log-normal draw, σ 5 %):
     yesterday's calibration per cylinder against the k each cylinder learns from its full strokes
-    in a day of work at 18 MPa (``StrokeLearner`` from yesterday's calibration; the work is the
-    calibration's schedule, each cylinder to its stops and back), on the unseen runs."""
+    in a day of work (``experiments.face.learn_at_work``), on the unseen runs."""
     aged, factors = aged_further(circuits, seed + 1)
     t0 = time.perf_counter()
-    learner = StrokeLearner(cal, "DN20", names, base.cylinder.stroke, 2000.0, at_stop=-1)
-    for c, r in zip(names, Plant(aged, supply_pressure=WORK_MPA * 1e6, seed=21).run(CALIBRATE)):
-        learner.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"], cylinders=[c])
+    learner = learn_at_work(cal, aged, base.cylinder.stroke)
     learnt = learner.calibration_learnt()
     out = {"further_k_factor": factors.tolist(), "factors": {}, "errors_mm": {}}
     print(f"  after more service (valves' k x {factors.min():.3f}-{factors.max():.3f}), a day of work at "
-          f"{WORK_MPA:g} MPa ({sum(learner.count[d].sum() for d in learner.count)} full strokes learnt):")
+          f"{WORK[0] / 1e6:g} MPa ({sum(learner.count[d].sum() for d in learner.count)} full strokes learnt):")
     for d in ("extend", "retract"):
-        truth = flow_ratios(base, aged, d, (WORK_MPA * 1e6,)) / flow_ratios(base, circuits, d, (WORK_MPA * 1e6,))
+        truth = flow_ratios(base, aged, d, (WORK[0],)) / flow_ratios(base, circuits, d, (WORK[0],))
         change = np.array([learnt.cylinders[(c, "DN20", d)].factor / cal.cylinders[(c, "DN20", d)].factor for c in names])
         miss = change / truth - 1.0
         print(f"    {d:8s} k learnt against yesterday's: the change found within {100 * np.sqrt(np.mean(miss ** 2)):.2f} % rms, "
               f"{100 * np.max(np.abs(miss)):.2f} % worst of the truth's")
         out["factors"][d] = {"rms_miss_pct": 100 * float(np.sqrt(np.mean(miss ** 2))),
                              "max_miss_pct": 100 * float(np.max(np.abs(miss)))}
-    worst = worst_errors(aged, names, {"yesterday's": cal, "learnt in service": learnt}, base.cylinder.stroke)
+    worst = unseen_errors(aged, {"yesterday's": cal, "learnt in service": learnt}, base.cylinder.stroke)
     for label, w in worst.items():
         cells = []
         for b, rows in BANDS.items():

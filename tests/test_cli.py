@@ -77,7 +77,8 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     from hydrapos.experiments.demo import format_summary, run_demo
 
     conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
-    result = run_demo(tmp_path / "report", progress=lambda m: None, conditions=conds, sweep_mpa=(8.0, 16.0, 25.0))
+    result = run_demo(tmp_path / "report", progress=lambda m: None, conditions=conds, sweep_mpa=(8.0, 16.0, 25.0),
+                      face_cylinders=3)
     page = (tmp_path / "report" / "index.html").read_text()
     assert page.count("data:image/png;base64,") >= 6  # figures embedded (the estimation run's among them) ...
     assert (tmp_path / "report" / "estimation-run.png").stat().st_size > 10_000
@@ -90,6 +91,13 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
                                                                 "sensor-feedback"}
     text = format_summary(result)
     assert "stroke estimation" in text and "position control" in text
+    # the face: each calibration's rows per band, its table and figure in the report, its lines in the summary
+    assert [(r["calibration"], r["band"]) for r in result["face"]] == [
+        (c, b) for c in ("the face's one calibration", "per cylinder (k and valve)",
+                         "after more service, yesterday's per cylinder", "after more service, learnt at work")
+        for b in ("5-10 MPa", "10-31.5 MPa")]
+    assert "A face of 3 DN20 cylinders" in page and (tmp_path / "report" / "face.png").stat().st_size > 10_000
+    assert "a face whose valves aged apart" in text and "learnt at work" in text
     on_disk = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert on_disk["control"] == result["control"]
 

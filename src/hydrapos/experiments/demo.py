@@ -12,7 +12,10 @@
    without a sensor (its partial moves close on the stops), and again keeping the sensor logs'
    delays (a face's cylinder beside one with a sensor: only k and F are its own).
 5. The control comparison (the quick grid, or the full one).
-6. A self-contained HTML report and a summary for the terminal.
+6. A face whose valves aged apart (``experiments.face.face_study``, on the second core during the
+   control comparison): calibrated per cylinder without a sensor, then learnt at work after more
+   service.
+7. A self-contained HTML report and a summary for the terminal.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
 from hydrapos.control.compare import calibrate_for, compare, delay_logs, self_calibration_logs
 from hydrapos.experiments import accuracy
+from hydrapos.experiments.face import DEMO_CYLINDERS, SEED, face_study, plot_face_study
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.params import load_preset
 from hydrapos.report.html import Report
@@ -65,7 +69,8 @@ def _second_core():
     18's demo took 141 s by its own timing from a clean clone against 197 s without it; with a
     warm cache it only loads them, in seconds. Then it calibrates the second circuit while this
     process calibrates the first, and the quick grid's controllers (``compare.calibrate_for``)
-    while this one measures the estimation's accuracy: the same computations as on one core, so
+    while this one measures the estimation's accuracy, and the face (``face_study``) while this one
+    compares the controllers: the same computations as on one core, so
     the same figures (to the byte), in 87 s against 131 with numba's cache warm and 124 against
     158 from an empty one (one run each, 2026-12-22). On an error here its queued work is
     dropped (what it is running finishes first)."""
@@ -86,9 +91,12 @@ def _calibrate_circuit(circuit, logs, field):
     return calibrate_points(points_from_logs(logs, circuit, pipe), circuit), self_calibrate(field, circuit, pipe)[0]
 
 
-def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None) -> dict:
+def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None,
+             face_cylinders: int = DEMO_CYLINDERS) -> dict:
     """Run the pipeline into folder ``out``; returns the summary (also ``out/summary.json``).
-    ``conditions`` and ``sweep_mpa`` shrink the control grid and the bench sweep (tests)."""
+    ``conditions`` and ``sweep_mpa`` shrink the control grid and the bench sweep, ``face_cylinders``
+    the face (0: none) (tests)."""
+    stages = 6 if face_cylinders else 5
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -103,13 +111,13 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
     with _second_core() as helper:
         compiling = helper.submit(_compile_estimator)
         # 1. the bench sweep
-        progress("1/5 simulating the bench sweep (full strokes at 5-30 MPa, DN10 and DN20) ...")
+        progress(f"1/{stages} simulating the bench sweep (full strokes at 5-30 MPa, DN10 and DN20) ...")
         t = time.perf_counter()
         sweep = bench_sweep_runs(presets=PRESETS, pressures_mpa=sweep_mpa)
         timings["bench sweep"] = time.perf_counter() - t
 
         # 2-3. calibration and the flow error table
-        progress("2/5 calibrating from operating points and by self-calibration ...")
+        progress(f"2/{stages} calibrating from operating points and by self-calibration ...")
         t = time.perf_counter()
         compiling.result()
         logs = {name: tuple([r.as_log(f"{name}-{p:g}MPa", displacement=sensor) for n, p, _, r in sweep if n == name]
@@ -143,7 +151,7 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
         timings["calibration"] = time.perf_counter() - t
 
         # 4. stroke-estimation accuracy on the main circuit
-        progress("3/5 stroke-estimation accuracy on runs the calibration never saw ...")
+        progress(f"3/{stages} stroke-estimation accuracy on runs the calibration never saw ...")
         t = time.perf_counter()
         pipe = main.pipe_label
         train, loads = delay_logs(main)
@@ -179,41 +187,69 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
         report.figure(trace_png, "one run, every sample: the estimates against the true stroke, their errors against the "
                                  "target, and the load the observer reads (the valve's commands move, hold and reverse it)")
         tunings = {} if tuning is None else {(main.name, 0.0): tuning.result()}
+        # the face, on the second core while this one compares the controllers
+        face = helper.submit(face_study, face_cylinders, SEED) if face_cylinders else None
 
-    # 5. control comparison
-    progress(f"4/5 control comparison ({'full' if full else 'quick'} grid) on the simulator ...")
-    t = time.perf_counter()
-    control_dir = out / "control"
-    summary = compare(circuits if full else {main.name: main}, control_dir, quick=not full, conditions=conditions,
-                      tunings=tunings)
-    band_rows = json.loads((control_dir / "bands.json").read_text())
-    timings["control comparison"] = time.perf_counter() - t
-    report.heading("3. Position control: final error per strategy, in closed loop on the simulator")
-    report.paragraph("Each strategy drives the same moves (both directions, targets from other starts) at 5-31.5 "
-                     "MPa, with and without a load none of them was calibrated for; time-based control's speeds "
-                     "are measured at 20 MPa without load. The self-calibrated controller's calibration saw no "
-                     "displacement sensor at all (closures between stops). Targets for the pressure-based "
-                     "controller: 95th percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
-    report.table(band_rows, {"strategy": "strategy", "band": "band", "n_runs": "runs",
-                             "p95_error_mm": "95th pct [mm]", "max_error_mm": "worst [mm]",
-                             "target_p95_mm": "target [mm]"}, 1,
-                 mark=lambda r: "met" if r["p95_error_mm"] <= r["target_p95_mm"] else "miss")
-    for png, caption in (("error_vs_pressure.png", "95th-percentile final error against supply pressure"),
-                         ("error_distribution.png", "every run's final error, per strategy"),
-                         ("trajectory.png", "one move, every strategy, with the valve-off points")):
-        if (control_dir / png).exists():
-            report.figure(control_dir / png, caption)
-    report.table(summary, {"strategy": "strategy", "supply_mpa": "supply [MPa]", "n_runs": "runs",
-                           "mean_error_mm": "mean [mm]", "p95_error_mm": "95th pct [mm]",
-                           "max_error_mm": "worst [mm]", "mean_time_s": "mean time [s]"}, 1)
+        # 5. control comparison
+        progress(f"4/{stages} control comparison ({'full' if full else 'quick'} grid) on the simulator ...")
+        t = time.perf_counter()
+        control_dir = out / "control"
+        summary = compare(circuits if full else {main.name: main}, control_dir, quick=not full, conditions=conditions,
+                          tunings=tunings)
+        band_rows = json.loads((control_dir / "bands.json").read_text())
+        timings["control comparison"] = time.perf_counter() - t
+        report.heading("3. Position control: final error per strategy, in closed loop on the simulator")
+        report.paragraph("Each strategy drives the same moves (both directions, targets from other starts) at 5-31.5 "
+                         "MPa, with and without a load none of them was calibrated for; time-based control's speeds "
+                         "are measured at 20 MPa without load. The self-calibrated controller's calibration saw no "
+                         "displacement sensor at all (closures between stops). Targets for the pressure-based "
+                         "controller: 95th percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
+        report.table(band_rows, {"strategy": "strategy", "band": "band", "n_runs": "runs",
+                                 "p95_error_mm": "95th pct [mm]", "max_error_mm": "worst [mm]",
+                                 "target_p95_mm": "target [mm]"}, 1,
+                     mark=lambda r: "met" if r["p95_error_mm"] <= r["target_p95_mm"] else "miss")
+        for png, caption in (("error_vs_pressure.png", "95th-percentile final error against supply pressure"),
+                             ("error_distribution.png", "every run's final error, per strategy"),
+                             ("trajectory.png", "one move, every strategy, with the valve-off points")):
+            if (control_dir / png).exists():
+                report.figure(control_dir / png, caption)
+        report.table(summary, {"strategy": "strategy", "supply_mpa": "supply [MPa]", "n_runs": "runs",
+                               "mean_error_mm": "mean [mm]", "p95_error_mm": "95th pct [mm]",
+                               "max_error_mm": "worst [mm]", "mean_time_s": "mean time [s]"}, 1)
 
-    # 6. the report
-    progress("5/5 writing the report ...")
+        face_rows = []
+        if face is not None:
+            progress(f"5/{stages} a face of {face_cylinders} cylinders whose valves aged apart (on the second core) ...")
+            t = time.perf_counter()
+            study = face.result()
+            timings["face (waited for)"] = time.perf_counter() - t
+            face_rows = study["rows"]
+            report.heading(f"4. A face of {face_cylinders} DN20 cylinders whose valves aged apart, with no sensor")
+            draws = study["draws"]
+            report.paragraph(
+                f"Each cylinder the DN20 circuit with its valve's k x {min(draws['valve_k']):.2f}-{max(draws['valve_k']):.2f}, "
+                f"its response x {min(draws['response']):.2f}-{max(draws['response']):.2f} and its friction x "
+                f"{min(draws['friction']):.2f}-{max(draws['friction']):.2f} (hydrapos experiment aged-face). Self-calibrated "
+                "from two logs of the face (12 and 24 MPa, full strokes, no displacement sensor): the face's one "
+                "calibration, and each cylinder's own k and valve delays (calibrate logs --self --per-cylinder); estimated "
+                "on runs none of it saw (9, 18, 30 MPa, partial moves). Then every valve aged further (k x "
+                f"{min(study['further_k']):.2f}-{max(study['further_k']):.2f}) and the face worked a day at 18 MPa: "
+                f"each cylinder's k learnt from its {study['strokes_learnt']} full strokes (StrokeLearner, estimate "
+                "--learn), against yesterday's calibration per cylinder, on the same runs of the aged face. Per "
+                "calibration, each cylinder's worst stroke error: median, 95th percentile and worst over the cylinders.")
+            report.table(face_rows, {"calibration": "calibration", "band": "band", "median_mm": "median [mm]",
+                                     "p95_mm": "95th pct [mm]", "max_mm": "worst [mm]", "target_mm": "target [mm]"}, 1,
+                         mark=lambda r: "met" if r["p95_mm"] <= r["target_mm"] else "miss")
+            report.figure(plot_face_study(study, out / "face.png"), "each cylinder's worst error on the unseen runs, "
+                          "per calibration")
+
+    # 7. the report
+    progress(f"{stages}/{stages} writing the report ...")
     timings["total"] = time.perf_counter() - t_start
     report.heading("Run")
     report.paragraph("Wall time per stage [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "note")
     result = {"points": point_rows, "estimation": acc_rows, "control_bands": band_rows, "control": summary,
-              "timings_s": timings}
+              "face": face_rows, "timings_s": timings}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
     result["report"] = str(report.write(out / "index.html"))
     return result
@@ -239,6 +275,14 @@ def format_summary(result: dict) -> str:
         ok = "met" if b["p95_error_mm"] <= b["target_p95_mm"] else "NOT met"
         lines.append(f"  {b['strategy']:41s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
                      f"{b['max_error_mm']:8.1f} {b['target_p95_mm']:7.0f}  {ok}")
+    if result.get("face"):
+        lines.append("")
+        lines.append("a face whose valves aged apart, no sensor: each cylinder's worst stroke error on unseen runs:")
+        lines.append(f"  {'calibration':46s} {'band':12s} {'median':>7s} {'p95':>7s} {'worst':>7s} {'target':>7s}")
+        for r in result["face"]:
+            ok = "met" if r["p95_mm"] <= r["target_mm"] else "NOT met"
+            lines.append(f"  {r['calibration']:46s} {r['band']:12s} {r['median_mm']:7.1f} {r['p95_mm']:7.1f} "
+                         f"{r['max_mm']:7.1f} {r['target_mm']:7.0f}  {ok}")
     t = result["timings_s"]
     lines.append("")
     lines.append(f"total {t['total']:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in t.items() if k != "total") + ")")

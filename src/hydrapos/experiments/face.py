@@ -24,6 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from hydrapos.calibration.learning import StrokeLearner
+from hydrapos.calibration.model import Calibration
+from hydrapos.estimation import StrokeEstimator
+from hydrapos.io.tables import Log
 from hydrapos.params import Circuit, load_preset
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
@@ -62,6 +66,42 @@ def aged_further(circuits: list[Circuit], seed: int, sigma: float = 0.05) -> tup
     (``sigma``; its response and the friction as they were), and the draws."""
     factors = np.exp(np.random.default_rng(seed).normal(0.0, sigma, len(circuits)))
     return [replace(c, valve=replace(c.valve, k=c.valve.k * f)) for c, f in zip(circuits, factors)], factors
+
+
+def calibration_logs(circuits: list[Circuit]) -> list[Log]:
+    """The face's logs to calibrate from (``CAL_RUNS``, ``CALIBRATE``), one per cylinder and run,
+    each named by its cylinder, without a displacement channel."""
+    return [replace(r.as_log(f"face-{p / 1e6:.0f}MPa", displacement=False), cylinder=c)
+            for p, seed in CAL_RUNS for c, r in zip(names(len(circuits)), Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
+
+
+def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float) -> dict[str, np.ndarray]:
+    """Each cylinder's worst stroke error [mm] on the runs it never saw (``UNSEEN_RUNS``), as
+    (runs, cylinders), per calibration (each cylinder estimated with its own from it)."""
+    cylinders = names(len(circuits))
+    worst = {label: np.zeros((len(UNSEEN_RUNS), len(circuits))) for label in calibrations}
+    for i, (p, seed) in enumerate(UNSEEN_RUNS):
+        for j, (c, r) in enumerate(zip(cylinders, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
+            log = r.as_log("unseen", displacement=False)
+            for label, calibration in calibrations.items():
+                est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
+                x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
+                worst[label][i, j] = 1e3 * np.max(np.abs(x - r.true["x"]))
+    return worst
+
+
+#: the day of work a face learns from after more service: (supply pressure [Pa], seed)
+WORK = (18e6, 21)
+
+
+def learn_at_work(calibration: Calibration, circuits: list[Circuit], stroke: float) -> StrokeLearner:
+    """A day of work (``WORK``: the calibration's schedule, each cylinder to its stops and back)
+    through a learner started from ``calibration``."""
+    cylinders = names(len(circuits))
+    learner = StrokeLearner(calibration, "DN20", cylinders, stroke, 2000.0, at_stop=-1)
+    for c, r in zip(cylinders, Plant(circuits, supply_pressure=WORK[0], seed=WORK[1]).run(CALIBRATE)):
+        learner.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"], cylinders=[c])
+    return learner
 
 
 def names(n: int) -> list[str]:
@@ -119,3 +159,65 @@ def aged_face_experiment(out: Path) -> list[Path]:
     csv = out / "valves.csv"
     table.to_csv(csv, index=False, float_format="%.5f")
     return [csv] + paths
+
+
+#: the demo's face: fewer cylinders than the benchmark's, the same draws' law
+DEMO_CYLINDERS = 12
+BANDS = {"5-10 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p < 10e6],
+         "10-31.5 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p >= 10e6]}  # rows of unseen_errors
+
+
+def face_study(n: int = DEMO_CYLINDERS, seed: int = SEED) -> dict:
+    """The face end to end (what ``hydrapos demo`` shows of it): n cylinders aged apart,
+    self-calibrated from ``CAL_RUNS`` without a sensor (the face's one calibration, and per
+    cylinder), estimated on ``UNSEEN_RUNS``; then aged further (every valve's k × σ 5 %) and
+    learnt from a day of work (``learn_at_work``), estimated on the same runs of the aged face
+    with yesterday's calibration and the learnt one. Returns the draws, each calibration's rows
+    (band, median / p95 / worst of each cylinder's worst error [mm]) and each cylinder's worst error."""
+    from hydrapos.calibration.strokes import self_calibrate
+
+    base, circuits, draws = aged_face(n, seed)
+    stroke = base.cylinder.stroke
+    cal = self_calibrate(calibration_logs(circuits), base, "DN20", per_cylinder=True)[0]
+    errors = unseen_errors(circuits, {"the face's one calibration": replace(cal, cylinders={}, cylinder_valves={}),
+                                      "per cylinder (k and valve)": cal}, stroke)
+    aged, further = aged_further(circuits, seed + 1)
+    learner = learn_at_work(cal, aged, stroke)
+    errors.update(unseen_errors(aged, {"after more service, yesterday's per cylinder": cal,
+                                       "after more service, learnt at work": learner.calibration_learnt()}, stroke))
+    rows = []
+    for label, w in errors.items():
+        for band, runs in BANDS.items():
+            per = w[runs].max(axis=0)
+            rows.append({"calibration": label, "band": band, "median_mm": float(np.median(per)),
+                         "p95_mm": float(np.percentile(per, 95)), "max_mm": float(per.max()),
+                         "target_mm": 18.0 if band == "5-10 MPa" else 9.0})
+    return {"cylinders": n, "seed": seed, "draws": {k: v.tolist() for k, v in draws.items()},
+            "further_k": further.tolist(), "strokes_learnt": int(sum(c.sum() for c in learner.count.values())),
+            "rows": rows, "per_cylinder_mm": {k: w.max(axis=0).tolist() for k, w in errors.items()}}
+
+
+def plot_face_study(study: dict, path: Path) -> Path:
+    """Each cylinder's worst stroke error on the unseen runs, per calibration, against its valve's k."""
+    from hydrapos.report.figures import pyplot, save
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8.0, 4.2))
+    x = np.arange(study["cylinders"]) + 1
+    for (label, worst), marker in zip(study["per_cylinder_mm"].items(), "oxs^"):
+        ax.plot(x, worst, marker, label=label, ms=6, mfc="none" if marker in "os^" else None)
+    ax.axhline(9.0, color="0.4", lw=0.8, ls="--", label="the 10-31.5 MPa target (9 mm)")
+    ax.set_xlabel("cylinder along the face")
+    ax.set_ylabel("worst stroke error on unseen runs [mm]")
+    ax.set_yscale("log")
+    from matplotlib.ticker import FixedLocator, NullFormatter, ScalarFormatter
+
+    ax.yaxis.set_major_locator(FixedLocator([2, 5, 10, 20, 50, 100, 200]))
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{i}\n{k:.2f}" for i, k in zip(x, study["draws"]["valve_k"])], fontsize=7)
+    ax.set_title(f"{study['cylinders']} cylinders, valves aged apart (second row of ticks: the valve's k factor)",
+                 fontsize=9)
+    ax.legend(fontsize=7)
+    return save(fig, path)

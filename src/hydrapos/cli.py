@@ -332,6 +332,11 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
         except CalibrationError as e:
             echo(f"no refit on closures ({e}): the full strokes' fit stands")
         cal = with_stroke_reference(cal, strokes, circuit.cylinder.stroke)  # with the final F (what a learner reads against)
+        refs = [f"{m.direction} lag {m.stroke_lag * 1e3:.0f} ms, k_s {m.stroke_k / m.k:.4f} x k"
+                for m in cal.models.values() if np.isfinite(m.stroke_lag)]
+        echo("full strokes' reference (what `estimate --learn` reads strokes against): " + "; ".join(refs) if refs else
+             "no full strokes' reference (no cylinder stroked at two pressures 10 % apart in 1/T): `estimate --learn` "
+             "reads strokes against the face's median cylinder")
         if cal.supply is not None:
             from hydrapos.calibration.supply import describe_supply
 

@@ -19,7 +19,13 @@ saw (9, 18, 30 MPa, other seeds, partial moves between full ones). Prints:
   extending (200 -> 700 mm) and once retracting (700 -> 250 mm) at 9, 18 and 30 MPa after a 1 s
   rest: the final position error's median, 95th percentile and worst over those moves per band,
   for time-based control (today's practice: the design's speed at 20 MPa for every cylinder),
-  pressure-based control with the face's one k, and pressure-based with each cylinder's own.
+  pressure-based control with the face's one k, and pressure-based with each cylinder's own;
+- after more service (every valve's k times a further log-normal draw, sigma 5 %): each valve's
+  change as learnt from a day of work at 18 MPa (``StrokeLearner``) against the truth, and the
+  unseen runs' errors with yesterday's calibration per cylinder and with the learnt one; in
+  closed loop, the day of work driven by a learning pressure-based controller (each cylinder to
+  its stops and back), then the closed loop's moves above with yesterday's calibration and with
+  what the controller learnt.
 
 Targets (issue 4, the estimator after self-calibration alone; issue 5, pressure-based control's
 p95): <= 9 mm at 10-31.5 MPa and <= 18 mm at 5-10 MPa.
@@ -103,7 +109,7 @@ def main(argv=None):
             cells.append(f"{b} {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f}")
             figures["errors_mm"].setdefault(label, {})[b] = dict(zip(("median", "p95", "max"), q))
         print(f"    {label:16s} " + ";  ".join(cells))
-    figures["in_service"] = in_service(base, circuits, names, cal, args.seed)
+    figures["in_service"] = in_service(base, circuits, names, cal, args.seed, control=not args.no_control)
     per = worst["own k and valve"].max(axis=0)
     j = int(np.argmax(per))
     print(f"  the worst cylinder with its own k and valve: {names[j]} ("
@@ -117,10 +123,12 @@ def main(argv=None):
         args.json.write_text(json.dumps(figures, indent=2))
 
 
-def in_service(base, circuits, names, cal, seed) -> dict:
+def in_service(base, circuits, names, cal, seed, control=True) -> dict:
     """The face after more service (every valve's k times a further log-normal draw, σ 5 %):
     yesterday's calibration per cylinder against the k each cylinder learns from its full strokes
-    in a day of work (``experiments.face.learn_at_work``), on the unseen runs."""
+    in a day of work (``experiments.face.learn_at_work``), on the unseen runs; with ``control``, also
+    in closed loop: the day of work driven by a learning controller, then the closed loop's moves
+    with yesterday's calibration and with what it learnt."""
     aged, factors = aged_further(circuits, seed + 1)
     t0 = time.perf_counter()
     learner = learn_at_work(cal, aged, base.cylinder.stroke)
@@ -145,7 +153,26 @@ def in_service(base, circuits, names, cal, seed) -> dict:
             out["errors_mm"].setdefault(label, {})[b] = dict(zip(("median", "p95", "max"), q))
         print(f"    {label:18s} " + ";  ".join(cells))
     print(f"    ({time.perf_counter() - t0:.0f} s)")
+    if control:
+        learnt, strokes = learn_in_closed_loop(base, aged, names, cal)
+        print(f"  after more service in closed loop: the day of work driven by a learning pressure-based controller "
+              f"from yesterday's calibration (each cylinder to the extended stop and back, {strokes} full strokes):")
+        out["control_mm"] = closed_loop(base, aged, names, {"yesterday's": cal, "learnt at work": learnt})
     return out
+
+
+def learn_in_closed_loop(base, circuits, names, cal):
+    """A day of work in closed loop at ``WORK``'s supply: every cylinder driven to the extended stop and
+    back to the retracted one (a target at a stop: on until the stop is detected) by a pressure-based
+    controller from ``cal`` that learns each cylinder's k as it goes; the calibration it learnt and
+    its strokes."""
+    stroke, n = base.cylinder.stroke, len(circuits)
+    ctl = PressureBased(cal, stroke, pipe="DN20", cylinders=names, learn=True)
+    plant = Plant(circuits, supply_pressure=WORK[0], seed=WORK[1])
+    plant.run([Step(0, 0.5)])
+    for target in (stroke, 0.0):
+        run_moves(plant, ctl, np.full(n, target), rest=1.0, max_time=40.0)
+    return ctl.learner.calibration_learnt(), int(sum(c.sum() for c in ctl.learner.count.values()))
 
 
 def closed_loop(base, circuits, names, calibrations) -> dict:

@@ -235,3 +235,37 @@ def test_estimate_learn_writes_the_face_s_learnt_calibration(face, tmp_path, cap
     out, err = capsys.readouterr()
     assert code != 0 and "needs a `cylinder` column" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) <= 3
+
+
+def test_a_pressure_based_controller_learns_its_valves_at_work(face, dn20):
+    """In closed loop from the face's one calibration: each cylinder driven to the extended stop
+    and back to the retracted one (18 MPa; a target at a stop is on until the estimator detects the
+    stop), which the controller learns from (``learn``). Each move ends at its stop (within 3 mm)
+    with the valve off within 0.3 s of the arrival; B's k against A's comes out as the steady model's flow ratio
+    (0.899 at 18 MPa, to 0.5 %); a partial move then (from the retracted stop to 700 mm) ends within 5 mm on every
+    cylinder, where the same controller without learning misses B by more than 15 mm."""
+    from hydrapos.control.controllers import PressureBased
+    from hydrapos.control.loop import run_moves
+
+    circuits, _, cal, _ = face
+    ctl = PressureBased(cal, 0.9, pipe="DN20", cylinders=NAMES, learn=True)
+    plant = Plant(circuits, supply_pressure=18e6, seed=3)
+    plant.run([Step(0, 0.5)])
+    for target in (0.9, 0.0):
+        for r in run_moves(plant, ctl, np.full(3, target), rest=1.0, max_time=40.0):
+            # (at rest after a retraction the locked rod-less chamber decompresses and pushes the rod out
+            # a little: test_strokes' 2 mm)
+            assert r.status == "done" and abs(r.final - target) < 3e-3, (target, r.status, r.final)
+            arrival = r.time[np.flatnonzero(np.abs(r.x - target) < 1e-4)[0]]
+            assert 0.0 < r.time[0] + r.time_to_target - arrival < 0.3, (target, r.time_to_target)
+    factors = ctl.learner.factors()
+    for d in ("extend", "retract"):
+        a, b = (factors[(name, "DN20", d)].factor for name in "AB")
+        truth = float(solve(circuits[1], d, 18e6, 0.05e6).flow / solve(dn20, d, 18e6, 0.05e6).flow)
+        assert b / a == pytest.approx(truth, rel=0.005) and factors[("B", "DN20", d)].n_strokes == 1, d
+    errors = {"learnt": [abs(r.error) for r in run_moves(plant, ctl, np.full(3, 0.7), rest=1.0)]}  # (on from the stop)
+    fresh = Plant(circuits, supply_pressure=18e6, seed=4)
+    fresh.run([Step(0, 0.5)])
+    errors["face"] = [abs(r.error) for r in run_moves(fresh, PressureBased(cal, 0.9, pipe="DN20", cylinders=NAMES),
+                                                      np.full(3, 0.7), rest=1.0)]
+    assert max(errors["learnt"]) <= 5e-3 and errors["face"][1] > 15e-3, errors

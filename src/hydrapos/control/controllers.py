@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hydrapos.calibration.learning import LAST_STOP
 from hydrapos.calibration.model import Calibration
 from hydrapos.estimation import EstimatorSettings, StrokeEstimator
 from hydrapos.estimation import kernel as EK
@@ -187,15 +188,28 @@ class PressureBased(_CutOff):
     ``run_on_per_load`` [s/N] is how the run-on changes with that load (a sensor log's), by
     default the calibration's stop delays' change with it. ``cylinders``: the names of a face's
     cylinders (``n`` of them), each estimated with its own k and valve delays where the
-    calibration has them, and each cut off with its own valve's off delay."""
+    calibration has them, and each cut off with its own valve's off delay.
+
+    A target at a stop (0 or the stroke) is a move to the stop: the valve stays on until the
+    estimator detects the stop from the pressures (the supply line's drop vanishing), then goes
+    off, as a face drives its cylinders to their stops; the maximum on-time still bounds it.
+    ``learn``: each cylinder's k learnt from those full strokes as it works
+    (:class:`hydrapos.calibration.learning.StrokeLearner` on every sample, at ``sample_rate``),
+    the estimator given it after each; :attr:`learner` holds what was learnt."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
                  observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None,
-                 cylinders=None, **kw):
+                 cylinders=None, learn: bool = False, sample_rate: float = 2000.0, **kw):
         n = kw.setdefault("n", 1 if cylinders is None else len(cylinders))
         settings = EstimatorSettings(observe_load=observe_load)
         self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, cylinders=cylinders,
                                                           settings=settings)
+        self.learner = None
+        if learn:
+            from hydrapos.calibration.learning import StrokeLearner
+
+            self.learner = StrokeLearner(calibration, pipe, [str(j) for j in range(n)] if cylinders is None else cylinders,
+                                         stroke, sample_rate)
         st = self.estimator.settings
         # each cylinder's off delays (its own valve's, where the calibration has them)
         super().__init__(stroke, run_on_time=self.estimator.prm[:, EK.DELAY_OFF_E].copy(),
@@ -206,29 +220,45 @@ class PressureBased(_CutOff):
                                 else run_on_per_load)
         self._x = np.zeros(n)
         self._v = np.zeros(n)
+        self._to_stop = np.zeros(n, dtype=bool)  # the move's target is a stop: on until it is detected
+        self._stopped = np.zeros(n, dtype=bool)  # ... and it was, in this move
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
             self.estimator.place(x0)
+            if self.learner is not None:  # (a piston told to rest at a stop: its next move may be a full stroke)
+                at = np.broadcast_to(np.asarray(x0, dtype=float), (self.n,))
+                known = (at <= 0.0) | (at >= self.stroke)
+                self.learner.state[known, LAST_STOP] = np.where(at[known] <= 0.0, -1.0, 1.0)
         super().start(target, x0, t0)
+        # to a stop: until the estimator detects it
+        self._to_stop = (self.direction != 0) & ((self.target <= 0.0) | (self.target >= self.stroke))
+        self._stopped = np.zeros(self.n, dtype=bool)
 
     def believed_position(self) -> np.ndarray:
         return self.estimator.x  # ... or from where the estimate has it
 
     def _observe(self, time, valve_cmd_now, measured):
         # ... and the estimator follows every sample, moving or not
-        o = self.estimator.update([time], valve_cmd_now[None, :],
-                                  np.asarray(measured["p_in"], dtype=float).reshape(1, -1),
-                                  np.asarray(measured["p_out"], dtype=float).reshape(1, -1))
+        cmd = valve_cmd_now[None, :]
+        p_in = np.asarray(measured["p_in"], dtype=float).reshape(1, -1)
+        p_out = np.asarray(measured["p_out"], dtype=float).reshape(1, -1)
+        o = self.estimator.update([time], cmd, p_in, p_out)
         self._x = o["x"][0]
         d = np.where(self.status == "moving", self.direction, 0)
         area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
         self._v = d * o["flow"][0] / area
+        self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
+        if self.learner is not None and self.learner.update([time], cmd, p_in, p_out):
+            self.estimator.set_k(*self.learner.k())
 
     def _position_speed(self, time, measured):
         return self._x, self._v
 
     def _should_stop(self, time, measured):
+        return np.where(self._to_stop, self._stopped, self._cut_off())
+
+    def _cut_off(self):
         # the run-on grows with a load that helps the motion and shrinks with one against it
         # (``run_on_per_load``: a sensor's, or the stop delays' line); the load is the estimator's
         load = self.estimator.state[:, EK.LOAD]

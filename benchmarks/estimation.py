@@ -167,14 +167,22 @@ def speed(cal, circuit):
 
     def learning(cmd, p_in, p_out):
         """The share of one core that ``StrokeLearner.update`` takes beside the estimator, in 10 ms
-        chunks at 2 kHz over the face's 10 s (a fresh learner)."""
+        chunks at 2 kHz over the face's 10 s (a fresh learner): each chunk through the estimator
+        first, untimed (its share is the streaming figure), then through the learner, timed, as a
+        face's loop takes them (the chunk read once from memory, by the estimator)."""
         names = [f"{j:04d}" for j in range(n)]
         StrokeLearner(cal, "DN20", names, 0.9, 2000.0).update(t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled first
         learner = StrokeLearner(cal, "DN20", names, 0.9, 2000.0)
-        t0 = time.perf_counter()
+        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
+        out = est.outputs(20)
+        taken = 0.0
         for k in range(0, m, 20):
-            learner.update(t[k:k + 20], cmd[k:k + 20], p_in[k:k + 20], p_out[k:k + 20])
-        return (time.perf_counter() - t0) / (m * 5e-4)
+            chunk = (t[k:k + 20], cmd[k:k + 20], p_in[k:k + 20], p_out[k:k + 20])
+            est.update(*chunk, out=out)
+            t0 = time.perf_counter()
+            learner.update(*chunk)
+            taken += time.perf_counter() - t0
+        return taken / (m * 5e-4)
 
     for label, make in (("synthetic", lambda: synthetic_face(n, m)), ("simulated", lambda: simulated_face(circuit, n, m))):
         cmd, p_in, p_out = make()

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 
 from hydrapos.calibration.model import Calibration, CalibrationError, CylinderK
-from hydrapos.calibration.strokes import BELOW, HOLD, LEVEL, MEAN, SETTLE
+from hydrapos.calibration.strokes import BELOW, HOLD, LEVEL, MEAN, MIN_LEVEL, MIN_READ, SETTLE
 
 MEMORY = 8  # full strokes of a direction a cylinder's k is a mean over (exponential)
 
@@ -63,7 +63,7 @@ def _level(st, d_buf, t_buf, min_count):
     k = int(st[K])
     inside = (t_buf[:k] > SETTLE) & (t_buf[:k] <= SETTLE + LEVEL)
     level = _nanmedian(d_buf[:k][inside]) if inside.sum() >= min_count else np.nan
-    if not level > 0.05e6:
+    if not level > MIN_LEVEL:
         st[PHASE] = -1.0
         return
     st[PHASE], st[HALF] = 1.0, 0.5 * level
@@ -97,7 +97,7 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
     hold = ring.shape[1]
     width = c_ring.shape[1] - 1  # the running mean's samples (MEAN)
     run_need = int(BELOW * rate)
-    min_count = int(0.1 * rate)
+    min_count = int(MIN_READ * rate)
     cap = d_buf.shape[1]
     for c in range(n):
         j = cols[c]

@@ -147,6 +147,8 @@ class FullStroke:
 
 
 LEVEL = 0.5  # s over which the drop's level is read, after SETTLE
+MIN_LEVEL = 0.05e6  # Pa: a smaller level is no move's signature
+MIN_READ = 0.1  # s of samples, at least, the level is read from
 
 
 def _flow_window(time, p_in, a, b, p_hold, rate) -> tuple[int, int] | None:
@@ -157,10 +159,10 @@ def _flow_window(time, p_in, a, b, p_hold, rate) -> tuple[int, int] | None:
     d = p_hold - moving_average(p_in[a:b], max(1, int(MEAN * rate)))
     t = time[a:b] - time[a]
     window = (t > SETTLE) & (t <= SETTLE + LEVEL)
-    if window.sum() < int(0.1 * rate):
+    if window.sum() < int(MIN_READ * rate):
         return None
     level = np.nanmedian(d[window])
-    if not level > 0.05e6:
+    if not level > MIN_LEVEL:
         return None
     half = 0.5 * level
     below = (d < half) & (t > SETTLE + LEVEL)  # a stop comes after the level was read

@@ -19,14 +19,15 @@ Safety in every one (:class:`Controller`): one command per cylinder (never both 
 maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen for 25 ms away
 from 0, where a sensor clips a tank pressure) de-energises that valve and latches its
 ``fault``; a target short of a stop is never driven into (targets must lie inside the stroke,
-and every cut-off aims at the target).
+and every cut-off aims at the target); a target at a stop is a move to it (pressure-based: on
+until the estimator detects the stop, as a face drives its cylinders home).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from hydrapos.calibration.learning import LAST_STOP
+from hydrapos.calibration.learning import LAST_STOP, StrokeLearner
 from hydrapos.calibration.model import Calibration
 from hydrapos.estimation import EstimatorSettings, StrokeEstimator
 from hydrapos.estimation import kernel as EK
@@ -206,17 +207,16 @@ class PressureBased(_CutOff):
                                                           settings=settings)
         self.learner = None
         if learn:
-            from hydrapos.calibration.learning import StrokeLearner
-
             self.learner = StrokeLearner(calibration, pipe, [str(j) for j in range(n)] if cylinders is None else cylinders,
                                          stroke, sample_rate)
-        st = self.estimator.settings
         # each cylinder's off delays (its own valve's, where the calibration has them)
         super().__init__(stroke, run_on_time=self.estimator.prm[:, EK.DELAY_OFF_E].copy(),
                          run_on_retract=self.estimator.prm[:, EK.DELAY_OFF_R].copy(), **kw)
         # s/N, extending and retracting: given (from sensor logs at two loads), else the stop delays'
-        # change with the load that the calibration's estimator follows (the same valve closing)
-        self.run_on_per_load = ((st.delay_load_off, st.delay_load_off_retract) if run_on_per_load is None
+        # change with the load that the calibration's estimator follows (the same valve closing: each
+        # cylinder's own valve's, in its parameter row, where the calibration has one)
+        prm = self.estimator.prm
+        self.run_on_per_load = ((prm[:, EK.LOAD_OFF_E].copy(), prm[:, EK.LOAD_OFF_R].copy()) if run_on_per_load is None
                                 else run_on_per_load)
         self._x = np.zeros(n)
         self._v = np.zeros(n)

@@ -353,3 +353,16 @@ def test_without_a_sensors_run_on_the_lead_follows_the_stop_delays_load_line(dn2
         errors[name] = r.error  # < 0: past the target (retracting)
     assert errors["none"] < -5e-3
     assert abs(errors["stop delays' load line"]) < 3e-3
+
+
+def test_each_cylinder_s_run_on_follows_its_own_valve_s_load_line():
+    """A face whose cylinder B has a valve of its own (a ``[[cylinder_valve]]`` row with its stop
+    delay's change with the load): B's run-on changes with the load by its own line, A's by the
+    face's, extending and retracting (the lines as written)."""
+    from hydrapos.calibration.model import Calibration, FlowModel
+
+    models = {("DN20", d): FlowModel("DN20", d, "orifice", 0.025, 0.014, 5e-6, 20e3) for d in ("extend", "retract")}
+    cal = Calibration(models, delays={"delay_load_off": -1e-6, "delay_load_off_retract": 3e-6},
+                      cylinder_valves={"B": {"opening_dip": 0.04, "delay_load_off": -2e-6}})
+    ctl = PressureBased(cal, 0.9, pipe="DN20", cylinders=["A", "B"])
+    assert ctl.run_on_per_load[0].tolist() == [-1e-6, -2e-6] and ctl.run_on_per_load[1].tolist() == [3e-6, 3e-6]

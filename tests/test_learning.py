@@ -78,6 +78,34 @@ def test_the_learner_finds_the_strokes_full_strokes_finds_in_any_chunks(face, dn
         assert f[:2] == e[:2] and f[2] == pytest.approx(e[2], rel=1e-12) and f[3] == pytest.approx(e[3], abs=1e-9)
 
 
+def test_a_face_on_one_time_axis_gives_the_same_strokes_fed_together(face, dn20):
+    """The face's cylinders logged on one time axis (a schedule of fixed durations, long enough to
+    reach the stops) and fed together, (M, 3) in chunks of random sizes: the same strokes as the
+    batch function finds in each cylinder's log."""
+    circuits, _, cal, _ = face
+    schedule = [Step(0, 1.0), Step(1, 9.0), Step(0, 1.0), Step(-1, 11.0), Step(0, 1.0), Step(1, 9.0), Step(0, 0.5)]
+    runs = Plant(circuits, supply_pressure=18e6, seed=9).run(schedule)
+    learner = StrokeLearner(cal, "DN20", NAMES, 0.9, 2000.0)
+    t = runs[0].time
+    cmd, p_in, p_out = (np.column_stack(a) for a in zip(*[(r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
+                                                          for r in runs]))
+    rng, k = np.random.default_rng(3), 0
+    while k < len(t):
+        b = k + int(rng.integers(1, 3000))
+        learner.update(t[k:b], cmd[k:b], p_in[k:b], p_out[k:b])
+        k = b
+    expected = []
+    for name, r in zip(NAMES, runs):
+        for s in full_strokes(replace(r.as_log("one axis", displacement=False), cylinder=name)):
+            m = cal.model("DN20", s.direction)
+            expected.append((name, s.direction, 0.9 * m.area_in / _integrals([s], (m.area_in, m.area_out), m.force,
+                                                                             m.exponent)[0]))
+    found = sorted((c, d, k) for c, d, _, k, _ in learner.strokes)
+    assert len(found) == len(expected) == 6  # each cylinder's retraction and second extension
+    for f, e in zip(found, sorted(expected)):
+        assert f[:2] == e[:2] and f[2] == pytest.approx(e[2], rel=1e-12)
+
+
 def test_a_face_learns_its_fouled_valve_from_a_day_of_work(face, dn20, tmp_path):
     """From the face's one calibration, a day of work at 18 MPa (each cylinder 2 full strokes)
     gives B's k against A's as the steady model's flow ratio of the two circuits (Eqs. 1-14:

@@ -74,7 +74,7 @@ def _level(st, d_buf, t_buf, min_count):
 
 
 @njit(cache=True)
-def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_buf, models, rate):
+def _chunk(time, cmd, p_in, p_out, cols, state, ring, write_ring, c_ring, d_buf, t_buf, q_buf, models, rate):
     """Every column ``cols[c]`` of a chunk through its cylinder's state, sample by sample: the flow
     window of each move as ``strokes._flow_window`` finds it in a whole move, and the integral of
     max(A_in·p_in − A_out·p_out − F, 0)^n dt over it (``models``: rows extend, retract of
@@ -83,18 +83,22 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
     the cylinder's stop before the move)."""
     m, n = cmd.shape
     ends = 0
+    quiet = np.empty(n, dtype=np.bool_)  # at rest through the chunk: nothing to do but count
     for c in range(n):  # a command other than -1, 0, +1 (NaN too) before any sample is taken
         last = state[cols[c], CMD]
+        changes = 0
         for i in range(m):
             u = cmd[i, c]
             if u != -1.0 and u != 0.0 and u != 1.0:
                 return i, c, np.empty((0, 6))
             if u != last:
-                ends += 1
+                changes += 1
                 last = u
+        ends += changes
+        quiet[c] = changes == 0 and state[cols[c], MOVING] == 0.0
     out = np.empty((ends, 6))
     found = 0
-    hold = ring.shape[1]
+    hold = ring.shape[0]
     width = c_ring.shape[1] - 1  # the running mean's samples (MEAN)
     run_need = int(BELOW * rate)
     min_count = int(MIN_READ * rate)
@@ -102,6 +106,14 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
     for c in range(n):
         j = cols[c]
         st = state[j]
+        if quiet[c]:
+            if write_ring:
+                for i in range(m):
+                    ring[int(st[SEEN] + i) % hold, j] = p_in[i, c]
+            st[REST] += m
+            st[T_PREV] = time[m - 1]
+            st[SEEN] += m
+            continue
         # in locals what every sample touches (a cylinder at rest touches nothing else)
         last, rest, t_prev, moving, seen = st[CMD], st[REST], st[T_PREV], st[MOVING] > 0.0, int(st[SEEN])
         pos = seen % hold  # the ring's place of this sample
@@ -109,7 +121,8 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
             t, u, pi = time[i], cmd[i, c], p_in[i, c]
             if u == last and not moving:
                 rest += 1.0
-                ring[j, pos] = pi
+                if write_ring:
+                    ring[pos, j] = pi
                 pos = pos + 1 if pos + 1 < hold else 0
                 t_prev = t
                 continue
@@ -128,8 +141,8 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
                     if start > 0 and rest >= min(hold, start):
                         lo = max(start - hold, 0)
                         rows = np.empty(start - lo)
-                        for r in range(lo, start):
-                            rows[r - lo] = ring[j, r % hold]
+                        for r in range(lo, start):  # (this chunk's from the chunk: the ring may get it after)
+                            rows[r - lo] = ring[r % hold, j] if r < seen else p_in[r - seen, c]
                         before = _nanmedian(rows)
                     moving = True
                     st[DIR], st[BEFORE], st[T0], st[K], st[T_MOVE] = u, before, t, 0.0, t_prev
@@ -184,7 +197,8 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, c_ring, d_buf, t_buf, q_bu
                 st[K] = k + 1
             else:
                 rest += 1.0
-            ring[j, pos] = pi
+            if write_ring:
+                ring[pos, j] = pi
             pos = pos + 1 if pos + 1 < hold else 0
             t_prev = t
         st[CMD], st[REST], st[T_PREV], st[MOVING], st[SEEN] = last, rest, t_prev, 1.0 if moving else 0.0, seen + m
@@ -236,7 +250,9 @@ class StrokeLearner:
         self.state[:, LAST_STOP] = 0.0 if at_stop is None else np.broadcast_to(np.asarray(at_stop, float), (n,))
         # each cylinder's last HOLD of p_in (a sample's row: its count mod HOLD), the running mean's
         # cumulative sums, and a move's first SETTLE + LEVEL of drops, times and flow integrands
-        self.ring = np.full((n, max(1, int(HOLD * self.rate))), np.nan)
+        self.ring = np.full((max(1, int(HOLD * self.rate)), n), np.nan)
+        self.in_step = True  # every cylinder fed together so far: the ring written a row per sample
+        self._every = np.arange(n)
         self.c_ring = np.zeros((n, max(1, int(MEAN * self.rate)) + 1))
         cap = int((SETTLE + LEVEL) * self.rate * 1.01) + 2
         self.d_buf, self.t_buf, self.q_buf = np.zeros((n, cap)), np.zeros((n, cap)), np.zeros((n, cap))
@@ -252,7 +268,7 @@ class StrokeLearner:
         those cylinders only, in that order (a face whose cylinders are logged on time axes of
         their own is fed axis by axis). Returns the full strokes that ended in it, each
         (cylinder, direction, end time [s], k_s, the window's duration T [s])."""
-        cols = np.arange(len(self.names)) if cylinders is None else self._columns(cylinders)
+        cols = self._every if cylinders is None else self._columns(cylinders)
         time = np.ascontiguousarray(time, dtype=float)
         m, n = len(time), len(cols)
         arrays = []
@@ -263,17 +279,26 @@ class StrokeLearner:
             arrays.append(a.reshape(m, n))
         if m == 0 or n == 0:
             return []
-        last = self.state[cols, T_PREV]
-        bad = np.flatnonzero(~(np.diff(time, prepend=np.nanmax(last) if np.isfinite(last).any() else -np.inf) > 0.0))
+        self.in_step &= cylinders is None
+        last = self.state[0, T_PREV] if self.in_step else np.nanmax(self.state[cols, T_PREV], initial=-np.inf)
+        bad = np.flatnonzero(~(np.diff(time, prepend=last if last == last else -np.inf) > 0.0))
         if len(bad):
             raise CalibrationError(f"sample {int(self.state[cols, SEEN].max()) + bad[0]} (counting from 0): time "
                                    f"{time[bad[0]]:g} s does not follow the one before; time must strictly increase")
-        i, c, rows = _chunk(time, *arrays, cols, self.state, self.ring, self.c_ring, self.d_buf, self.t_buf, self.q_buf,
-                            self._models, self.rate)
+        seen = int(self.state[0, SEEN])
+        i, c, rows = _chunk(time, *arrays, cols, self.state, self.ring, not self.in_step, self.c_ring, self.d_buf,
+                            self.t_buf, self.q_buf, self._models, self.rate)
         if i >= 0:
             j = cols[c]
             raise CalibrationError(f"valve_cmd of cylinder {self.names[j]}, sample {int(self.state[j, SEEN]) + i} "
                                    f"(counting from 0): {arrays[0][i, c]:g} is not -1, 0 or +1")
+        if self.in_step:  # the chunk's last HOLD of p_in into the ring, a row per sample (in two where it wraps)
+            hold = len(self.ring)
+            first = max(m - hold, 0)
+            at = (seen + first) % hold
+            k = min(m - first, hold - at)
+            self.ring[at:at + k] = arrays[1][first:first + k]
+            self.ring[:m - first - k] = arrays[1][first + k:]
         new = []
         for j, direction, end, integral, duration, before in rows:
             if before != -direction or not integral > 0.0:  # not from the other stop: no full stroke

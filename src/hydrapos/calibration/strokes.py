@@ -246,8 +246,9 @@ def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float)
     cylinder with the model's k reads (:attr:`FlowModel.stroke_k`). Each stroke's
     k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt (V = ``volume``) over its window of
     duration T; assumed, ln k_s = a_c − stroke_lag/T: the window runs long by a lag the same for
-    every stroke of a direction (on the presets' runs 96 ms extending, 57 ms retracting, about the
-    valve's on-delays), and a_c is the cylinder's. stroke_lag is fitted within each cylinder's
+    every stroke of a direction (the aged face's full strokes at 8-30 MPa against each circuit's
+    steady flow: 96 ms extending, 57 ms retracting, to 0.2 % rms; docs/estimation.md), and a_c is
+    the cylinder's. stroke_lag is fitted within each cylinder's
     strokes (a cylinder's own k does not enter it), stroke_k is exp of the mean a_c (each cylinder
     once; the strokes of one-cylinder logs are one cylinder's). NaN, NaN unless
     some cylinder stroked at durations ``SPREAD`` apart."""

@@ -166,6 +166,29 @@ def test_the_learner_sees_the_whole_face_age_where_the_calibration_has_a_stroke_
         assert np.median([relative[(name, "DN20", d)].factor for name in NAMES]) == pytest.approx(1.0, abs=1e-12)
 
 
+def test_a_stroke_under_a_load_is_read_with_the_load_it_is_told(face, dn20):
+    """The day of work under a 20 kN load pushing the rod in: a learner not told of it reads every
+    extension's k low and every retraction's high (the load takes from the extension's drive and
+    adds to the retraction's: measured 2.7 % and 4.3 %); told the load, the same factors as the
+    day without it, to 0.3 %."""
+    circuits, _, cal, work = face
+    free = _feed(StrokeLearner(cal, "DN20", NAMES, 0.9, 2000.0, at_stop=-1), work).factors()
+    loaded = [replace(r.as_log("loaded", displacement=False), cylinder=name) for name, r in
+              zip(NAMES, Plant(circuits, supply_pressure=18e6, seed=5).run([replace(s, external_force=20e3) for s in CYCLE]))]
+    blind = _feed(StrokeLearner(cal, "DN20", NAMES, 0.9, 2000.0, at_stop=-1), loaded).factors()
+    told = StrokeLearner(cal, "DN20", NAMES, 0.9, 2000.0, at_stop=-1)
+    for lg in loaded:
+        told.update(lg.time, lg.valve_cmd, lg.channels["p_in"], lg.channels["p_out"], cylinders=[lg.cylinder],
+                    load=np.full(len(lg.time), 20e3))
+    for key, own in free.items():
+        off = blind[key].factor / own.factor - 1.0
+        assert (off < -0.02) if key[2] == "extend" else (off > 0.03), (key, off)
+        assert told.factors()[key].factor == pytest.approx(own.factor, rel=0.003), key
+    with pytest.raises(CalibrationError, match=r"load: expected shape \(4, 3\)"):
+        StrokeLearner(cal, "DN20", NAMES, 0.9, 2000.0).update(np.arange(4) * 5e-4, np.zeros((4, 3)), np.zeros((4, 3)),
+                                                              np.zeros((4, 3)), load=np.zeros(2))
+
+
 def test_the_learner_follows_a_valve_over_its_memory(face, dn20):
     """With a memory of one stroke a cylinder's k is its last stroke's; with the default, the
     running mean of all of them while fewer than ``memory`` came (by hand from the strokes' k_s)."""

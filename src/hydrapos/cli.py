@@ -559,7 +559,8 @@ def _estimate_logs(logs, make, learner=None) -> list[dict[str, np.ndarray]]:
                 a, b = cuts[g][block], cuts[g][block + 1]
                 if b > a:
                     parts[g].append(ests[g].update(*(v[a:b] for v in d)))
-                    learnt |= bool(learner.update(*(v[a:b] for v in d), cylinders=names[g]))
+                    # under the load the estimate has (its observer's, with --observe-load)
+                    learnt |= bool(learner.update(*(v[a:b] for v in d), cylinders=names[g], load=parts[g][-1]["load"]))
             if learnt:
                 for est, n in zip(ests, names):
                     est.set_k(*learner.k(n))

@@ -74,14 +74,16 @@ def _level(st, d_buf, t_buf, min_count):
 
 
 @njit(cache=True)
-def _chunk(time, cmd, p_in, p_out, cols, state, ring, write_ring, c_ring, d_buf, t_buf, q_buf, models, rate):
+def _chunk(time, cmd, p_in, p_out, load, cols, state, ring, write_ring, c_ring, d_buf, t_buf, q_buf, models, rate):
     """Every column ``cols[c]`` of a chunk through its cylinder's state, sample by sample: the flow
     window of each move as ``strokes._flow_window`` finds it in a whole move, and the integral of
-    max(A_in·p_in − A_out·p_out − F, 0)^n dt over it (``models``: rows extend, retract of
-    A_in, A_out, F, n). Returns the first bad command's (sample, column) or (-1, -1), and the
+    max(A_in·p_in − A_out·p_out − F ∓ load, 0)^n dt over it (``models``: rows extend, retract of
+    A_in, A_out, F, n; ``load`` [N] (M, n) or (1, n), + pushing the rod in: against an extension,
+    with a retraction). Returns the first bad command's (sample, column) or (-1, -1), and the
     moves that ended with a window: rows (column, direction, end time, integral, duration,
     the cylinder's stop before the move)."""
     m, n = cmd.shape
+    per_sample = 1 if load.shape[0] == m else 0  # (a load per sample, or one per cylinder)
     ends = 0
     quiet = np.empty(n, dtype=np.bool_)  # at rest through the chunk: nothing to do but count
     for c in range(n):  # a command other than -1, 0, +1 (NaN too) before any sample is taken
@@ -162,7 +164,7 @@ def _chunk(time, cmd, p_in, p_out, cols, state, ring, write_ring, c_ring, d_buf,
                 d = st[BEFORE] - mean
                 dir_row = 0 if st[DIR] > 0.0 else 1
                 a_in, a_out, force, expo = models[dir_row, 0], models[dir_row, 1], models[dir_row, 2], models[dir_row, 3]
-                drive = max(a_in * pi - a_out * p_out[i, c] - force, 0.0)
+                drive = max(a_in * pi - a_out * p_out[i, c] - force - st[DIR] * load[i * per_sample, c], 0.0)
                 q = drive ** expo * (t - t_prev)
                 if q != q:
                     q = 0.0  # (as nansum)
@@ -262,12 +264,17 @@ class StrokeLearner:
         self.var = {d: np.zeros(n) for d in self.models}
         self.strokes: list[tuple[str, str, float, float, float]] = []  # (cylinder, direction, end time [s], k_s, T [s])
 
-    def update(self, time, valve_cmd, p_in, p_out, cylinders=None) -> list[tuple[str, str, float, float, float]]:
+    def update(self, time, valve_cmd, p_in, p_out, cylinders=None, load=None) -> list[tuple[str, str, float, float, float]]:
         """Take a chunk of readings (SI): ``time`` (M,), the others (M, N) (or (M,) for one
         cylinder), as :meth:`StrokeEstimator.update` takes them; with ``cylinders`` (names), of
         those cylinders only, in that order (a face whose cylinders are logged on time axes of
-        their own is fed axis by axis). Returns the full strokes that ended in it, each
-        (cylinder, direction, end time [s], k_s, the window's duration T [s])."""
+        their own is fed axis by axis). ``load`` [N] (+ pushes the rod in): the load on each
+        cylinder, (M, N) per sample as the estimator's ``load`` output gives it (its load
+        observer's), (N,) or one for all; default none. A stroke under a load the learner is not
+        told of reads k off by about half the load's share of the drive: 20 kN pushing the rod in
+        at 18 MPa, 2.7 % low extending and 4.3 % high retracting (``tests/test_learning.py``).
+        Returns the full strokes that ended in it, each (cylinder, direction, end time [s], k_s,
+        the window's duration T [s])."""
         cols = self._every if cylinders is None else self._columns(cylinders)
         time = np.ascontiguousarray(time, dtype=float)
         m, n = len(time), len(cols)
@@ -279,6 +286,14 @@ class StrokeLearner:
             arrays.append(a.reshape(m, n))
         if m == 0 or n == 0:
             return []
+        load = np.zeros((1, n)) if load is None else np.asarray(load, dtype=float)
+        if load.shape in ((), (n,)) or (n == 1 and load.shape == (1,)):
+            load = np.ascontiguousarray(np.broadcast_to(load, (1, n)))
+        elif load.shape == (m,) and n == 1:
+            load = load.reshape(m, 1)
+        if load.shape not in ((1, n), (m, n)):
+            raise CalibrationError(f"load: expected shape ({m}, {n}), ({n},) or one value, got {np.shape(load)}")
+        load = np.ascontiguousarray(load)
         self.in_step &= cylinders is None
         last = self.state[0, T_PREV] if self.in_step else np.nanmax(self.state[cols, T_PREV], initial=-np.inf)
         bad = np.flatnonzero(~(np.diff(time, prepend=last if last == last else -np.inf) > 0.0))
@@ -286,7 +301,7 @@ class StrokeLearner:
             raise CalibrationError(f"sample {int(self.state[cols, SEEN].max()) + bad[0]} (counting from 0): time "
                                    f"{time[bad[0]]:g} s does not follow the one before; time must strictly increase")
         seen = int(self.state[0, SEEN])
-        i, c, rows = _chunk(time, *arrays, cols, self.state, self.ring, not self.in_step, self.c_ring, self.d_buf,
+        i, c, rows = _chunk(time, *arrays, load, cols, self.state, self.ring, not self.in_step, self.c_ring, self.d_buf,
                             self.t_buf, self.q_buf, self._models, self.rate)
         if i >= 0:
             j = cols[c]

@@ -249,7 +249,7 @@ class PressureBased(_CutOff):
         area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
         self._v = d * o["flow"][0] / area
         self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
-        if self.learner is not None and self.learner.update([time], cmd, p_in, p_out):
+        if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 
     def _position_speed(self, time, measured):

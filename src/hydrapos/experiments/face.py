@@ -10,9 +10,12 @@ shared main line, its drop along the face and the neighbours' moves are not simu
 
 ``hydrapos experiment aged-face --out DIR`` writes the face's logs as a face's logger would (one
 file per supply pressure, the cylinders' rows interleaved with a ``cylinder`` column, no
-displacement sensor, the simulator's truth as ``true_*`` columns), and ``valves.csv``: each
-cylinder's draws and the truth to judge a calibration by, the steady model's flow of its circuit
-over the preset's (Eqs. 1-14) and its valve's response (dead time + opening time).
+displacement sensor, the simulator's truth as ``true_*`` columns), the day of work of the face
+after more service (``service-18MPa``: every valve's k times a further draw, σ 5 %, to learn from
+with ``estimate --learn``), and ``valves.csv``: each cylinder's draws and the truth to judge a
+calibration by, the steady model's flow of its circuit over the preset's (Eqs. 1-14), its valve's
+response (dead time + opening time), and the service's further k and the change of its flow at
+18 MPa.
 ``benchmarks/face.py`` measures what the calibration per cylinder makes of them.
 """
 
@@ -152,10 +155,19 @@ def aged_face_experiment(out: Path) -> list[Path]:
     for kind, runs, schedule in (("face", CAL_RUNS, CALIBRATE), ("unseen", UNSEEN_RUNS, UNSEEN)):
         for p, seed in runs:
             paths.append(write_face_log(run_face(circuits, p, seed, schedule), logs / f"{kind}-{p / 1e6:g}MPa.parquet"))
+    # after more service: the day of work of the face aged further, to learn from (estimate --learn)
+    aged, further = aged_further(circuits, SEED + 1)
+    paths.append(write_face_log(run_face(aged, *WORK, CALIBRATE), logs / f"service-{WORK[0] / 1e6:g}MPa.parquet"))
+    served = [(WORK[0],)]
     table = pd.DataFrame({"cylinder": names(len(circuits)), "valve_k_factor": draws["valve_k"],
                           "valve_response_ms": [1e3 * (c.valve.dead_time + c.valve.opening_time) for c in circuits],
                           "friction_factor": draws["friction"], "flow_ratio_extend": flow_ratios(base, circuits, "extend"),
-                          "flow_ratio_retract": flow_ratios(base, circuits, "retract")})
+                          "flow_ratio_retract": flow_ratios(base, circuits, "retract"),
+                          "service_valve_k_factor": further,
+                          "service_flow_change_extend": flow_ratios(base, aged, "extend", *served)
+                          / flow_ratios(base, circuits, "extend", *served),
+                          "service_flow_change_retract": flow_ratios(base, aged, "retract", *served)
+                          / flow_ratios(base, circuits, "retract", *served)})
     csv = out / "valves.csv"
     table.to_csv(csv, index=False, float_format="%.5f")
     return [csv] + paths

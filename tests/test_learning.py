@@ -276,7 +276,10 @@ def test_estimate_learn_writes_the_face_s_learnt_calibration(face, tmp_path, cap
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "learnt from 6 extending and 3 retracting full strokes, against the full strokes' reference" in out
-    a, b = (float(re.search(rf"  {name}: extend k x(\S+) \(2 strokes\)", out).group(1)) for name in "AB")
+    a, b = (float(re.search(rf"  {name}: extend k x(\S+) \(2 strokes; ", out).group(1)) for name in "AB")
+    # each against the calibration's (here the face's one: B's the most below it, and named)
+    assert re.search(r"  B: extend k x0\.9\d\d \(2 strokes; -\d\.\d % on the calibration's\)", out)
+    assert "changed apart from the face since the calibration" in out and "B extend k" in out
     assert b / a == pytest.approx(0.899, abs=0.005)  # the steady model's flow ratio at 18 MPa, to the 3 digits printed
     learnt = Calibration.load(tmp_path / "learnt.toml")
     assert {c for c, _, _ in learnt.cylinders} == set(NAMES)

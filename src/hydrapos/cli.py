@@ -508,11 +508,24 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             "full strokes' reference: self-calibrate from full strokes at two pressures or more for one)")
         click.echo(f"learnt from {counts['extend']} extending and {counts['retract']} retracting full strokes, "
                    f"against {reference} -> {learn_file}")
+        changes = []  # each learnt k against the calibration's (its own, or the face's)
         for c in learner.names:
-            own = [f"{d} k x{learnt.cylinders[key].factor:.3f} ({learnt.cylinders[key].n_strokes} strokes)"
-                   for d in ("extend", "retract")
-                   if (key := (c, learner.pipe, d)) in learnt.cylinders and learner.count[d][learner.names.index(c)]]
+            own = []
+            for d in ("extend", "retract"):
+                key = (c, learner.pipe, d)
+                if key in learnt.cylinders and learner.count[d][learner.names.index(c)]:
+                    before = cal.cylinders[key].factor if key in cal.cylinders else 1.0
+                    now = learnt.cylinders[key].factor
+                    own.append(f"{d} k x{now:.3f} ({learnt.cylinders[key].n_strokes} strokes; "
+                               f"{100 * (now / before - 1):+.1f} % on the calibration's)")
+                    changes.append({"cylinder": c, "direction": d, "k_factor": now / before})
             click.echo(f"  {c}: " + (", ".join(own) if own else "no full stroke: the calibration's k"))
+        from hydrapos.calibration.strokes import STAND_OUT, standing_out
+
+        odd = standing_out(changes)
+        if odd:
+            click.echo(f"changed apart from the face since the calibration (beyond {STAND_OUT:g} robust standard "
+                       f"deviations of the face's changes; the valves to look at first): " + "; ".join(odd))
     if plot:
         if len(frames) > 1:
             _plot_face(logs, frames, plot, str(log))

@@ -133,7 +133,7 @@ def _memory_floor(cmd, p_in, p_out, x, sigma, flow, load, flags):
 BLOCK = 2000  # samples of a block when a log is taken block by block (1 s at 2 kHz)
 
 
-def speed(cal, circuit):
+def speed(cal, circuit, selfcal):
     """Per input: batch through ``update`` ((M, N) time-major in, read in place stretch by stretch;
     fresh outputs included, and in blocks of ``BLOCK`` samples into one set of outputs), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
@@ -171,8 +171,9 @@ def speed(cal, circuit):
         first, untimed (its share is the streaming figure), then through the learner, timed, as a
         face's loop takes them (the chunk read once from memory, by the estimator)."""
         names = [f"{j:04d}" for j in range(n)]
-        StrokeLearner(cal, "DN20", names, 0.9, 2000.0).update(t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled first
-        learner = StrokeLearner(cal, "DN20", names, 0.9, 2000.0)
+        # with the self-calibration's models (a learner reads strokes against its full-stroke reference)
+        StrokeLearner(selfcal, "DN20", names, 0.9, 2000.0).update(t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled first
+        learner = StrokeLearner(selfcal, "DN20", names, 0.9, 2000.0)
         est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n)
         out = est.outputs(20)
         taken = 0.0
@@ -239,7 +240,7 @@ def main(argv=None):
     d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k.startswith("delay_") and k != "delay_pressure"}
     print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from three sensor logs (10 and 28 "
           f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
-    figures = {"speed": speed(cal, circuit), "delays_ms": d}
+    figures = {"speed": speed(cal, circuit, selfcal), "delays_ms": d}
     if not args.speed_only:
         print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
         figures["accuracy"] = measure_accuracy(circuit, cal, tuned, selfcal, sister)

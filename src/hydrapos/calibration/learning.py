@@ -33,6 +33,7 @@ ports, a hose's deposits), F is the face's.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -165,7 +166,7 @@ def _chunk(time, cmd, p_in, p_out, load, cols, state, ring, write_ring, c_ring, 
                 dir_row = 0 if st[DIR] > 0.0 else 1
                 a_in, a_out, force, expo = models[dir_row, 0], models[dir_row, 1], models[dir_row, 2], models[dir_row, 3]
                 drive = max(a_in * pi - a_out * p_out[i, c] - force - st[DIR] * load[i * per_sample, c], 0.0)
-                q = drive ** expo * (t - t_prev)
+                q = (math.sqrt(drive) if expo == 0.5 else drive ** expo) * (t - t_prev)  # (numpy's ** 0.5 is its sqrt)
                 if q != q:
                     q = 0.0  # (as nansum)
                 tk = t - st[T0]

@@ -45,7 +45,7 @@ from hydrapos.calibration.strokes import self_calibrate
 from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
-from hydrapos.experiments.face import (BANDS, CYLINDERS, SEED, WORK, aged_face, aged_further, calibration_logs,
+from hydrapos.experiments.face import (CYLINDERS, SEED, WORK, aged_face, aged_further, band_quantiles, calibration_logs,
                                       flow_ratios, learn_at_work, unseen_errors)
 from hydrapos.experiments.face import names as cylinder_names
 from hydrapos.physics.operating_point import solve
@@ -84,7 +84,7 @@ def main(argv=None):
     calibrations = {"face": replace(cal, cylinders={}, cylinder_valves={}), "own k": replace(cal, cylinder_valves={}),
                     "own k and valve": cal}
 
-    figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}, "errors_mm": {}}
+    figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}}
     for d in ("extend", "retract"):
         truth = flow_ratios(base, circuits, d)
         found = np.array([cal.cylinders[(c, "DN20", d)].factor for c in names])
@@ -102,13 +102,7 @@ def main(argv=None):
 
     worst = unseen_errors(circuits, calibrations, base.cylinder.stroke)
     print("  each cylinder's worst stroke error on the unseen runs (mm), over the cylinders: median / p95 / worst")
-    for label, w in worst.items():
-        cells = []
-        for b, rows in BANDS.items():
-            q = quantiles(w[rows].max(axis=0))
-            cells.append(f"{b} {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f}")
-            figures["errors_mm"].setdefault(label, {})[b] = dict(zip(("median", "p95", "max"), q))
-        print(f"    {label:16s} " + ";  ".join(cells))
+    figures["errors_mm"] = print_bands(worst, 16)
     figures["in_service"] = in_service(base, circuits, names, cal, args.seed, control=not args.no_control)
     per = worst["own k and valve"].max(axis=0)
     j = int(np.argmax(per))
@@ -123,6 +117,15 @@ def main(argv=None):
         args.json.write_text(json.dumps(figures, indent=2))
 
 
+def print_bands(worst, width: int) -> dict:
+    """Print each calibration's median / p95 / worst per band (``band_quantiles``) and return them."""
+    found = band_quantiles(worst)
+    for label, per_band in found.items():
+        print(f"    {label:{width}s} " + ";  ".join(f"{b} {q['median']:.1f} / {q['p95']:.1f} / {q['max']:.1f}"
+                                                  for b, q in per_band.items()))
+    return found
+
+
 def in_service(base, circuits, names, cal, seed, control=True) -> dict:
     """The face after more service (every valve's k times a further log-normal draw, σ 5 %):
     yesterday's calibration per cylinder against the k each cylinder learns from its full strokes
@@ -133,7 +136,7 @@ def in_service(base, circuits, names, cal, seed, control=True) -> dict:
     t0 = time.perf_counter()
     learner = learn_at_work(cal, aged, base.cylinder.stroke)
     learnt = learner.calibration_learnt()
-    out = {"further_k_factor": factors.tolist(), "factors": {}, "errors_mm": {}}
+    out = {"further_k_factor": factors.tolist(), "factors": {}}
     print(f"  after more service (valves' k x {factors.min():.3f}-{factors.max():.3f}), a day of work at "
           f"{WORK[0] / 1e6:g} MPa ({sum(learner.count[d].sum() for d in learner.count)} full strokes learnt):")
     for d in ("extend", "retract"):
@@ -144,14 +147,8 @@ def in_service(base, circuits, names, cal, seed, control=True) -> dict:
               f"{100 * np.max(np.abs(miss)):.2f} % worst of the truth's")
         out["factors"][d] = {"rms_miss_pct": 100 * float(np.sqrt(np.mean(miss ** 2))),
                              "max_miss_pct": 100 * float(np.max(np.abs(miss)))}
-    worst = unseen_errors(aged, {"yesterday's": cal, "learnt in service": learnt}, base.cylinder.stroke)
-    for label, w in worst.items():
-        cells = []
-        for b, rows in BANDS.items():
-            q = quantiles(w[rows].max(axis=0))
-            cells.append(f"{b} {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f}")
-            out["errors_mm"].setdefault(label, {})[b] = dict(zip(("median", "p95", "max"), q))
-        print(f"    {label:18s} " + ";  ".join(cells))
+    out["errors_mm"] = print_bands(unseen_errors(aged, {"yesterday's": cal, "learnt in service": learnt},
+                                                 base.cylinder.stroke), 18)
     print(f"    ({time.perf_counter() - t0:.0f} s)")
     if control:
         learnt, strokes = learn_in_closed_loop(base, aged, names, cal)

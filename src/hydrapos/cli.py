@@ -508,17 +508,16 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             "full strokes' reference: self-calibrate from full strokes at two pressures or more for one)")
         click.echo(f"learnt from {counts['extend']} extending and {counts['retract']} retracting full strokes, "
                    f"against {reference} -> {learn_file}")
-        changes = []  # each learnt k against the calibration's (its own, or the face's)
-        for c in learner.names:
+        changes = []  # each learnt k against the calibration's (its own, or the face's: the learner's prior)
+        for j, c in enumerate(learner.names):
             own = []
             for d in ("extend", "retract"):
-                key = (c, learner.pipe, d)
-                if key in learnt.cylinders and learner.count[d][learner.names.index(c)]:
-                    before = cal.cylinders[key].factor if key in cal.cylinders else 1.0
-                    now = learnt.cylinders[key].factor
-                    own.append(f"{d} k x{now:.3f} ({learnt.cylinders[key].n_strokes} strokes; "
-                               f"{100 * (now / before - 1):+.1f} % on the calibration's)")
-                    changes.append({"cylinder": c, "direction": d, "k_factor": now / before})
+                if learner.count[d][j]:
+                    now = learnt.cylinders[(c, learner.pipe, d)]
+                    change = now.factor / learner.prior[d][j]
+                    own.append(f"{d} k x{now.factor:.3f} ({now.n_strokes} strokes; "
+                               f"{100 * (change - 1):+.1f} % on the calibration's)")
+                    changes.append({"cylinder": c, "direction": d, "k_factor": change})
             click.echo(f"  {c}: " + (", ".join(own) if own else "no full stroke: the calibration's k"))
         from hydrapos.calibration.strokes import STAND_OUT, standing_out
 
@@ -575,8 +574,9 @@ def _estimate_logs(logs, make, learner=None) -> list[dict[str, np.ndarray]]:
                     # under the load the estimate has (its observer's, with --observe-load)
                     learnt |= bool(learner.update(*(v[a:b] for v in d), cylinders=names[g], load=parts[g][-1]["load"]))
             if learnt:
+                ks = dict(zip(learner.names, zip(*learner.k())))  # each cylinder's (extend, retract), once
                 for est, n in zip(ests, names):
-                    est.set_k(*learner.k(n))
+                    est.set_k(*np.array([ks[c] for c in n]).T)
         outs = [{key: np.concatenate([p[key] for p in ps]) for key in ps[0]} for ps in parts]
     estimates: list = [None] * len(logs)
     for group, o in zip(groups, outs):

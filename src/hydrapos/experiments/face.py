@@ -179,6 +179,18 @@ BANDS = {"5-10 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p < 10e6],
          "10-31.5 MPa": [i for i, (p, _) in enumerate(UNSEEN_RUNS) if p >= 10e6]}  # rows of unseen_errors
 
 
+def band_quantiles(errors: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per calibration and band (``BANDS``), the median, 95th percentile and worst over the
+    cylinders of each cylinder's worst error in the band's runs (``unseen_errors``' arrays)."""
+    out = {}
+    for label, w in errors.items():
+        for band, runs in BANDS.items():
+            per = w[runs].max(axis=0)
+            out.setdefault(label, {})[band] = {"median": float(np.median(per)), "p95": float(np.percentile(per, 95)),
+                                               "max": float(per.max())}
+    return out
+
+
 def face_study(n: int = DEMO_CYLINDERS, seed: int = SEED) -> dict:
     """The face end to end (what ``hydrapos demo`` shows of it): n cylinders aged apart,
     self-calibrated from ``CAL_RUNS`` without a sensor (the face's one calibration, and per
@@ -197,13 +209,9 @@ def face_study(n: int = DEMO_CYLINDERS, seed: int = SEED) -> dict:
     learner = learn_at_work(cal, aged, stroke)
     errors.update(unseen_errors(aged, {"after more service, yesterday's per cylinder": cal,
                                        "after more service, learnt at work": learner.calibration_learnt()}, stroke))
-    rows = []
-    for label, w in errors.items():
-        for band, runs in BANDS.items():
-            per = w[runs].max(axis=0)
-            rows.append({"calibration": label, "band": band, "median_mm": float(np.median(per)),
-                         "p95_mm": float(np.percentile(per, 95)), "max_mm": float(per.max()),
-                         "target_mm": 18.0 if band == "5-10 MPa" else 9.0})
+    rows = [{"calibration": label, "band": band, **{f"{k}_mm": v for k, v in q.items()},
+             "target_mm": 18.0 if band == "5-10 MPa" else 9.0}
+            for label, per_band in band_quantiles(errors).items() for band, q in per_band.items()]
     return {"cylinders": n, "seed": seed, "draws": {k: v.tolist() for k, v in draws.items()},
             "further_k": further.tolist(), "strokes_learnt": int(sum(c.sum() for c in learner.count.values())),
             "rows": rows, "per_cylinder_mm": {k: w.max(axis=0).tolist() for k, w in errors.items()}}

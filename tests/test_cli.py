@@ -118,6 +118,7 @@ ERRORS = [
      "unknown strategy 'by-guess' (known: time-based, pressure-based"),
     (["compare", "--quick", "--out", "unused", "--rest", "-1"], "--rest"),
     (["compare", "--sequence", "--out", "unused", "--rest", "0"], "--rest"),
+    (["compare", "--to-stop", "--sequence", "--out", "unused"], "give one of --quick, --sequence and --to-stop"),
     (["steady", "--sweep", "5:31.5"], "START:STOP:COUNT"),
     (["steady", "--sweep", "30:5:3"], "START <= STOP"),
     (["steady", "--p-in", "abc"], "'abc' is not a valid float"),

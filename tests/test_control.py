@@ -80,6 +80,19 @@ def test_time_based_by_hand():
     assert list(c.status) == ["done", "done"] and list(c.switchings) == [1, 1]
 
 
+def test_time_based_holds_a_move_to_a_stop_on_for_its_margin_more():
+    # 0 -> the extended stop (0.9 m) at 0.15 m/s: 6.0 s, and 25 % more: 7.5 s; 0.5 m -> the
+    # retracted stop at 0.1 m/s: 5.0 s, 6.25 s with the margin, 5.0 s without
+    c = TimeBased(0.9, 0.15, 0.1, n=2, stop_margin=0.25)
+    c.start([0.9, 0.0], [0.0, 0.5], t0=0.0)
+    assert c.on_time == pytest.approx([7.5, 6.25])
+    plain = TimeBased(0.9, 0.15, 0.1, stop_margin=0.0)
+    plain.start(0.0, 0.5)
+    assert plain.on_time == pytest.approx([5.0])
+    with pytest.raises(ValueError, match="stop_margin -0.1"):
+        TimeBased(0.9, 0.15, 0.1, stop_margin=-0.1)
+
+
 class _Faulty(Plant):
     """A plant whose sensors fail at ``t_fault``: ``kind`` is dropout, frozen, spike or collapse."""
 
@@ -172,12 +185,12 @@ def test_the_grids_rest_before_a_move_is_the_one_asked_for(dn20):
     """Each grid move starts after the plant's 0.5 s settle and the rest its controller watches
     (``compare(rest=...)``, ``--rest``): the loop reads one sample at rest, steps through the
     rest, then the move's first step, so its trajectory begins two 0.5 ms steps past 0.5 s + rest."""
-    from hydrapos.control.compare import Condition, Tuning, run_group
+    from hydrapos.control.compare import Condition, Group, Tuning, run_group
 
     cond = Condition(20.0, 0.0, 100.0, 0.0, 1)
     timed = Tuning(None, (0.2, 0.3), {}, (0.0, 0.0), None, None)  # time-based needs only its speeds
     for rest in (0.3, 2.0):
-        rows, kept = run_group(("time-based", dn20, [cond], timed, {cond}, rest))
+        rows, kept = run_group(Group("time-based", dn20, [cond], timed, frozenset({cond}), rest))
         assert kept[("time-based", cond)].time[0] == pytest.approx(0.5 + rest + 2 * 5e-4, abs=1e-6)
         assert rows[0]["status"] == "done"
 
@@ -366,3 +379,35 @@ def test_each_cylinder_s_run_on_follows_its_own_valve_s_load_line():
                       cylinder_valves={"B": {"opening_dip": 0.04, "delay_load_off": -2e-6}})
     ctl = PressureBased(cal, 0.9, pipe="DN20", cylinders=["A", "B"])
     assert ctl.run_on_per_load[0].tolist() == [-1e-6, -2e-6] and ctl.run_on_per_load[1].tolist() == [3e-6, 3e-6]
+
+
+def test_moves_to_a_stop_time_based_falls_short_or_holds_on_the_pressure_based_arrives(dn20, tuned, tmp_path,
+                                                                                         monkeypatch):
+    """A full extension of DN20 from the retracted stop (``hydrapos compare --to-stop``, one move).
+    Time-based, its speed measured at 20 MPa (0.9 m in 4.7 s: on for 5.9 s with the 25 % margin):
+    at 5 MPa the piston moves at about 0.09 m/s (10.1 s for the stroke, Eq. 15's steady flow), so
+    it rests about 0.9 - 5.9 x 0.09 = 0.37 m short; at 31.5 MPa it arrives after about 3.7 s and
+    the valve stays on for about 2 s more. The pressure-based controller arrives at both and holds
+    the valve on only until its estimator sees the stop (the supply line's drop gone for 50 ms,
+    the drop's filters' lag besides: within 0.3 s in test_learning's closed loop); sensor feedback
+    until its sensor reads the stop (within 1 mm: the valve goes off as the piston arrives)."""
+    import json
+
+    from hydrapos.control import to_stop as T
+    from hydrapos.control.compare import Tuning
+
+    speeds = tuple(abs(float(solve(dn20, d, 20e6, 0.05e6).speed)) for d in ("extend", "retract"))
+    monkeypatch.setattr(T, "calibrate_for", lambda circuit, pipe: Tuning(tuned, speeds, {}, (0.0, 0.0), None, None))
+    table = T.compare_to_stop({"paper-dn20": dn20}, tmp_path, strategies=("time-based", "pressure-based", "sensor-feedback"),
+                              moves=((0.0, None),), pressures=(5.0, 31.5), loads_kn=(0.0,), margins=(0.25,), workers=1)
+    row = {(r["strategy"], r["supply_mpa"]): r for r in table}
+    low, high = row["time-based, margin 25 %", 5.0], row["time-based, margin 25 %", 31.5]
+    assert low["n_arrived"] == 0 and 300.0 < low["max_off_stop_mm"] < 450.0
+    assert high["n_arrived"] == 1 and 1.5 < high["mean_on_at_stop_s"] < 2.5
+    for p in (5.0, 31.5):
+        r = row["pressure-based", p]
+        assert r["n_arrived"] == 1 and r["max_off_stop_mm"] < 2.0 and 0.0 < r["mean_on_at_stop_s"] < 0.2
+        r = row["sensor-feedback", p]
+        assert r["n_arrived"] == 1 and r["max_off_stop_mm"] < 2.0 and r["mean_on_at_stop_s"] < 0.002
+    assert json.loads((tmp_path / "to_stop.json").read_text())["table"] == table
+    assert (tmp_path / "to_stop.csv").exists() and (tmp_path / "to_stop.png").stat().st_size > 0

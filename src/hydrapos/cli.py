@@ -657,20 +657,28 @@ def _known_strategies(ctx, param, value):
               help="Instead of the grid: a chain of six moves from the retracted stop at six pressures under 0 and "
                    "20 kN, on one controller in sequence (as a face runs them) and as single moves "
                    "(sequence.csv, sequence.json, sequence.png; both presets about 18 minutes on 2 cores).")
+@click.option("--to-stop", is_flag=True,
+              help="Instead of the grid: full and partial moves to both stops at six pressures under 0 and 20 kN: "
+                   "whether each strategy gets there and how long it holds the valve on against the stop "
+                   "(time-based at margins of 25 and 150 %; to_stop.csv, to_stop.json, to_stop.png; DN20 about "
+                   "a minute on 2 cores).")
 @click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
-                   "supply's level there), in the grid and with --sequence (default 1).")
+                   "supply's level there), in the grid, with --sequence and with --to-stop (default 1).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence, its files).")
+              help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence or --to-stop, "
+                   "their files).")
 @click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
               help="Run only this strategy, named as in the summary (repeat for several); default all six.")
-def compare_cmd(preset, params_file, quick, sequence, rest, out_dir, strategies):
+def compare_cmd(preset, params_file, quick, sequence, to_stop, rest, out_dir, strategies):
     """Run time-based, pressure-based (with and without the load observer) and sensor-feedback
     control over a grid of supply pressures, loads, moves, pipe layouts and valve response
     times on the simulator; print the error per strategy and pressure. The full grid (without
-    --quick) runs DN10 and DN20 unless a circuit is given; so does --sequence."""
+    --quick) runs DN10 and DN20 unless a circuit is given; so do --sequence and --to-stop."""
     from hydrapos.control.compare import STRATEGIES, compare
 
+    if sum((quick, sequence, to_stop)) > 1:
+        raise click.UsageError("give one of --quick, --sequence and --to-stop")
     if quick or preset or params_file:
         circuit = pick_circuit(preset, params_file)
         circuits = {circuit.name: circuit}
@@ -683,6 +691,13 @@ def compare_cmd(preset, params_file, quick, sequence, rest, out_dir, strategies)
         click.echo(f"moves {' -> '.join(f'{v:g}' for v in CHAIN_MM)} mm from the retracted stop, {rest:g} s at "
                    "rest before each; |final error| [mm]")
         click.echo(format_table(figures))
+    elif to_stop:
+        from hydrapos.control import to_stop as T
+
+        figures = T.compare_to_stop(circuits, out_dir, strategies=strategies or STRATEGIES, rest=rest)
+        click.echo(f"moves to a stop ({', '.join(T.describe_moves())}) under {' and '.join(f'{v:g}' for v in T.LOADS_KN)} "
+                   f"kN, {rest:g} s at rest before each; arrived: within {T.ARRIVED * 1e3:g} mm of the stop")
+        click.echo(T.format_table(figures))
     else:
         click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES,
                                           rest=rest)))

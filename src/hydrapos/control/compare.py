@@ -31,6 +31,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from hydrapos.calibration.model import Calibration
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.valve import with_valve_response
-from hydrapos.control.controllers import PressureBased, SensorFeedback, TimeBased
+from hydrapos.control.controllers import STOP_MARGIN, PressureBased, SensorFeedback, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.params import Circuit
 from hydrapos.physics.operating_point import solve
@@ -57,6 +58,7 @@ PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)  # the grid's supply pressur
 BANDS = (("5-10 MPa", (5.0, 10.0), 18.0), ("10-31.5 MPa", (10.0, np.inf), 9.0))
 FULL_MOVES_MM = ((0.0, 100.0), (0.0, 400.0), (100.0, 800.0), (800.0, 300.0), (600.0, 150.0))  # the full grid's
 FULL_LOADS_KN = (0.0, 10.0, 20.0, 30.0)
+MAX_TIME = 60.0  # s: a move's loop ends after this at most (the controllers' maximum on-time a second less)
 
 
 def self_calibration_logs(circuit: Circuit, pressures=((10e6, 9), (28e6, 8))) -> list:
@@ -141,10 +143,10 @@ def calibrate_for(circuit: Circuit, pipe: str) -> Tuning:
                   self_calibrate(field, circuit, pipe, delays=cal.delays)[0])
 
 
-def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int):
+def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: int, stop_margin: float = STOP_MARGIN):
     stroke = circuit.cylinder.stroke
     if strategy == "time-based":
-        return TimeBased(stroke, *tuning.speeds, n=n)
+        return TimeBased(stroke, *tuning.speeds, stop_margin=stop_margin, n=n)
     if strategy == "pressure-based":
         return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n)
     if strategy == "pressure + load observer":
@@ -172,25 +174,47 @@ def settled_plant(circuit: Circuit, supply, x0, loads, seed: int) -> Plant:
     return plant
 
 
-def run_group(args) -> tuple[list[dict], dict]:
-    """One strategy on conditions that share a circuit and a seed, all at once (a worker's
-    unit of work), each move after ``rest`` seconds at rest watched by the controller; the rows,
-    and the moves of the conditions in ``keep``."""
-    strategy, circuit, conds, tuning, keep, rest = args
-    pipe = circuit.pipe_label
+ARRIVED = 1e-3  # m: a piston this close to its stop has arrived there
+
+
+class Group(NamedTuple):
+    """A worker's unit of work: one strategy on conditions that share a circuit and a seed."""
+
+    strategy: str
+    circuit: Circuit
+    conditions: list[Condition]
+    tuning: Tuning
+    keep: frozenset = frozenset()  # the conditions whose moves come back whole (trajectories)
+    rest: float = 1.0  # s at rest before the move, the controller watching
+    max_time: float = MAX_TIME  # s: the loop ends after this at most (the maximum on-time a second less)
+    stop_margin: float = STOP_MARGIN  # time-based: the margin on a move to a stop
+
+
+def run_group(group: Group) -> tuple[list[dict], dict]:
+    """The group's conditions all at once (one plant, one controller), each move after its
+    rest; the rows, and the moves of the conditions in ``keep``. A move to a stop also gets
+    ``arrival_s`` (from its first command until the piston came within ``ARRIVED`` of the stop;
+    NaN if it did not) and ``on_at_stop_s`` (how long the valve stayed on after that: 0 where it
+    went off before the arrival)."""
+    strategy, circuit, conds, tuning, keep, rest, max_time, margin = group
+    pipe, stroke = circuit.pipe_label, circuit.cylinder.stroke
     loads = np.array([c.load_kn * 1e3 for c in conds])
     plant = settled_plant(circuit, [c.supply_mpa * 1e6 for c in conds], [c.x0_mm * 1e-3 for c in conds], loads,
                           conds[0].seed)  # settled under its load ...
-    ctl = _controller(strategy, circuit, tuning, pipe, len(conds))
+    ctl = _controller(strategy, circuit, tuning, pipe, len(conds), margin)
+    ctl.max_on_time = max_time - 1.0
     results = run_moves(plant, ctl, np.array([c.target_mm * 1e-3 for c in conds]), external_force=loads,
-                        rest=rest)  # ... and watched at rest before the move
+                        rest=rest, max_time=max_time)  # ... and watched at rest before the move
     rows, kept = [], {}
     for c, r in zip(conds, results):
         rows.append({"strategy": strategy, **asdict(c), "final_mm": r.final * 1e3, "error_mm": r.error * 1e3,
                      "abs_error_mm": abs(r.error) * 1e3,
-                     "error_pct_stroke": 100 * abs(r.error) / circuit.cylinder.stroke, "time_s": r.time_to_target,
+                     "error_pct_stroke": 100 * abs(r.error) / stroke, "time_s": r.time_to_target,
                      "overshoot_mm": r.overshoot * 1e3, "switchings": r.switchings, "status": r.status,
                      "fault": r.fault})
+        if r.target <= 0.0 or r.target >= stroke:
+            arrival = r.arrival(ARRIVED)
+            rows[-1].update({"arrival_s": arrival, "on_at_stop_s": max(r.time_to_target - arrival, 0.0)})
         if c in keep:
             kept[(strategy, c)] = r
     return rows, kept
@@ -248,12 +272,12 @@ def compare(circuits: dict[str, Circuit], out: Path, quick: bool = True, workers
             for name, valve in dict.fromkeys(k[:2] for k in groups)}
     tunings = {k: v for k, v in (tunings or {}).items() if k in made}
     todo = [k for k in made if k not in tunings]
-    keep = {trajectory_condition(conditions)}
+    keep = frozenset({trajectory_condition(conditions)})
     workers = workers or min(2, os.cpu_count() or 1)
     with ProcessPoolExecutor(max_workers=workers) if workers > 1 else contextlib.nullcontext() as pool:
         tunings.update(zip(todo, _spread(pool, calibrate_for, [(made[k], made[k].pipe_label) for k in todo],
                                          desc="calibrate", unit="circuit")))
-        jobs = [((s, made[k[:2]], conds, tunings[k[:2]], keep, rest),)
+        jobs = [(Group(s, made[k[:2]], conds, tunings[k[:2]], keep, rest),)
                 for s in strategies for k, conds in groups.items()]
         parts = _spread(pool, run_group, jobs, desc="compare", unit="group")
     rows: list[dict] = []

@@ -8,7 +8,7 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
 (−1, 0 or +1 each). It runs unchanged against the simulator and, later, real I/O.
 
 - :class:`TimeBased` — today's practice on faces: the valve on for distance / speed, the speed
-  calibrated at one reference pressure.
+  calibrated at one reference pressure (to a stop with a margin more).
 - :class:`PressureBased` — the paper's method: the stroke estimated from inlet and return
   pressure, the valve off when the estimate plus the predicted run-on (estimated speed × the
   identified off delay, corrected for the estimated load where the load observer runs)
@@ -20,7 +20,8 @@ maximum on-time per move; a sensor fault (NaN, out of range, or a signal frozen 
 from 0, where a sensor clips a tank pressure) de-energises that valve and latches its
 ``fault``; a target short of a stop is never driven into (targets must lie inside the stroke,
 and every cut-off aims at the target); a target at a stop is a move to it (pressure-based: on
-until the estimator detects the stop, as a face drives its cylinders home).
+until the estimator detects the stop, as a face drives its cylinders home; time-based: on for
+its time and a margin more; sensor feedback: on until its sensor reads the stop).
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ class Controller:
         self.direction = np.zeros(n, dtype=np.int8)
         self.switchings = np.zeros(n, dtype=np.int64)
         self.target = np.full(n, np.nan)  # no move yet
+        self.to_stop = np.zeros(n, dtype=bool)
 
     def start(self, target, x0=None, t0: float = 0.0) -> None:
         """Begin a move of every cylinder from ``x0`` to ``target`` [m] (scalars or (N,)).
@@ -81,6 +83,8 @@ class Controller:
         self.status = np.where(self.direction != 0, "moving", "done").astype(object)
         self.fault = np.full(self.n, "", dtype=object)
         self.switchings = np.zeros(self.n, dtype=np.int64)
+        # a target at a stop (0 or the stroke) is a move to the stop, each strategy its own way
+        self.to_stop = (self.direction != 0) & ((target <= 0.0) | (target >= self.stroke))
         self._last = {ch: np.full(self.n, np.nan) for ch in self.channels}
         self._same = {ch: np.zeros(self.n, dtype=np.int64) for ch in self.channels}
         self._begin()
@@ -149,18 +153,29 @@ class Controller:
         raise NotImplementedError
 
 
+#: time-based control's margin on a move to a stop: the valve on for (1 + margin) × distance / speed,
+#: so that a slower move still gets there (an assumption for today's practice; a face's sequence
+#: sets its own, and a margin short of the speed's fall at a low supply leaves the piston short)
+STOP_MARGIN = 0.25
+
+
 class TimeBased(Controller):
-    """The valve on for |target − x0| / speed, the speed measured once at a reference pressure."""
+    """The valve on for |target − x0| / speed, the speed measured once at a reference pressure;
+    a target at a stop (0 or the stroke) with ``stop_margin`` more (:data:`STOP_MARGIN`), held
+    on against the stop for whatever the move did not need of it."""
 
     channels = ("p_in",)
 
-    def __init__(self, stroke: float, speed_extend: float, speed_retract: float, **kw):
+    def __init__(self, stroke: float, speed_extend: float, speed_retract: float, stop_margin: float = STOP_MARGIN,
+                 **kw):
         super().__init__(stroke, **kw)
-        self.speeds = (speed_extend, speed_retract)
+        if not stop_margin >= 0.0:
+            raise ValueError(f"stop_margin {stop_margin:g}: must be 0 or more")
+        self.speeds, self.stop_margin = (speed_extend, speed_retract), stop_margin
 
     def _begin(self) -> None:
         speed = np.where(self.direction >= 0, self.speeds[0], self.speeds[1])
-        self.on_time = np.abs(self.target - self.x0) / speed
+        self.on_time = np.abs(self.target - self.x0) / speed * np.where(self.to_stop, 1.0 + self.stop_margin, 1.0)
 
     def _should_stop(self, time, measured):
         return time - self.t0 >= self.on_time
@@ -220,8 +235,7 @@ class PressureBased(_CutOff):
                                 else run_on_per_load)
         self._x = np.zeros(n)
         self._v = np.zeros(n)
-        self._to_stop = np.zeros(n, dtype=bool)  # the move's target is a stop: on until it is detected
-        self._stopped = np.zeros(n, dtype=bool)  # ... and it was, in this move
+        self._stopped = np.zeros(n, dtype=bool)  # the stop detected in this move
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
@@ -231,9 +245,7 @@ class PressureBased(_CutOff):
                 known = (at <= 0.0) | (at >= self.stroke)
                 self.learner.state[known, LAST_STOP] = np.where(at[known] <= 0.0, -1.0, 1.0)
         super().start(target, x0, t0)
-        # to a stop: until the estimator detects it
-        self._to_stop = (self.direction != 0) & ((self.target <= 0.0) | (self.target >= self.stroke))
-        self._stopped = np.zeros(self.n, dtype=bool)
+        self._stopped = np.zeros(self.n, dtype=bool)  # to a stop: on until the estimator detects it
 
     def believed_position(self) -> np.ndarray:
         return self.estimator.x  # ... or from where the estimate has it
@@ -256,7 +268,7 @@ class PressureBased(_CutOff):
         return self._x, self._v
 
     def _should_stop(self, time, measured):
-        return np.where(self._to_stop, self._stopped, self._cut_off())
+        return np.where(self.to_stop, self._stopped, self._cut_off())
 
     def _cut_off(self):
         # the run-on grows with a load that helps the motion and shrinks with one against it
@@ -274,7 +286,8 @@ class SensorFeedback(_CutOff):
     """The same cut-off on a displacement sensor (the reference a sensor-equipped cylinder
     gives): position and speed from a 50 ms least-squares line through the sensor (over 10 ms
     the laser's noise makes the speed 20 % noisy, and the first noisy prediction past the
-    target stops the valve early)."""
+    target stops the valve early). A target at a stop: on until the sensor reads the piston
+    within ``tolerance`` of it."""
 
     channels = ("x",)
 
@@ -298,6 +311,13 @@ class SensorFeedback(_CutOff):
         self._t[i] = time
         self._x[i] = self._last_x
         self._k += 1
+
+    def _should_stop(self, time, measured):
+        cut = super()._should_stop(time, measured)
+        if not self.to_stop.any():
+            return cut
+        arrived = np.abs(_each(measured["x"], self.n, float) - self.target) <= self.tolerance
+        return np.where(self.to_stop, arrived, cut)
 
     def _position_speed(self, time, measured):
         x_now = np.asarray(measured["x"], dtype=float)

@@ -26,6 +26,13 @@ class MoveResult:
     time: np.ndarray  # the trajectory, for figures
     x: np.ndarray
     command: np.ndarray
+    t0: float = 0.0  # the move's first command [s], on the trajectory's clock
+
+    def arrival(self, within: float = 1e-3) -> float:
+        """Seconds from the first command until the piston first came within ``within`` [m] of
+        its target (NaN if it never did)."""
+        near = np.flatnonzero(np.abs(self.x - self.target) <= within)
+        return float(self.time[near[0]] - self.t0) if near.size else float("nan")
 
 
 def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0, max_time: float = 60.0,
@@ -83,7 +90,7 @@ def run_moves(plant: Plant, controller: Controller, targets, settle: float = 1.0
         off = t_off[i] if np.isfinite(t_off[i]) else time[end[i]]
         results.append(MoveResult(target, float(x0[i]), final, final - target, float(off - t_begin), over,
                                   int(controller.switchings[i]), str(controller.status[i]), str(controller.fault[i]),
-                                  time[: end[i] + 1], xi, command[: end[i] + 1, i]))
+                                  time[: end[i] + 1], xi, command[: end[i] + 1, i], t_begin))
     return results
 
 

@@ -7,8 +7,8 @@ at the reference speed and a margin more (``controllers.STOP_MARGIN``): below th
 pressure, or under a load against the move, the piston runs slower and may come to rest short of
 the stop; above it, the valve stays on against the stop for what the move did not need, and the
 support's cycle is that much longer (the "low system efficiency" of time control the paper
-names). A margin that reaches the stop at the lowest supply (:data:`MARGINS`' second) is that
-much longer on against it everywhere else. The pressure-based controllers hold the valve on until their estimator sees the stop in
+names). A margin that reaches the stop at the lowest supply (:data:`MARGINS`' second, nearly) is
+that much longer on against it everywhere else. The pressure-based controllers hold the valve on until their estimator sees the stop in
 the pressures (the supply line's drop vanishing). Sensor feedback aims its cut-off at the stop
 and coasts in.
 
@@ -40,7 +40,8 @@ from hydrapos.report.figures import pyplot, save
 MOVES_MM = ((0.0, None), (None, 0.0), (300.0, None), (600.0, 0.0))  # (start, stop); None: the stroke's end
 LOADS_KN = (0.0, 20.0)
 # time-based control's margins on a move to a stop: the default, and one that reaches the stop at
-# 5 MPa on DN20 when the speed was measured at 20 MPa (its full retraction takes 2.3 times as long)
+# 5 MPa on DN20 without a load when the speed was measured at 20 MPa (the full retraction takes 2.3
+# times as long there; an extension under 20 kN more)
 MARGINS = (STOP_MARGIN, 1.5)
 MAX_TIME = 120.0  # s: DN10's full retraction at 5 MPa takes about 58 s
 

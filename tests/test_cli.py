@@ -78,7 +78,7 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
 
     conds = [Condition(12.0, 0.0, 400.0, 0.0, 1), Condition(28.0, 800.0, 300.0, 20.0, 1)]
     result = run_demo(tmp_path / "report", progress=lambda m: None, conditions=conds, sweep_mpa=(8.0, 16.0, 25.0),
-                      face_cylinders=3)
+                      face_cylinders=3, stop_pressures=(28.0,))
     page = (tmp_path / "report" / "index.html").read_text()
     assert page.count("data:image/png;base64,") >= 6  # figures embedded (the estimation run's among them) ...
     assert (tmp_path / "report" / "estimation-run.png").stat().st_size > 10_000
@@ -98,6 +98,14 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
         for b in ("5-10 MPa", "10-31.5 MPa")]
     assert "A face of 3 DN20 cylinders" in page and (tmp_path / "report" / "face.png").stat().st_size > 10_000
     assert "a face whose valves aged apart" in text and "learnt at work" in text
+    # the moves to a stop at 28 MPa: time-based (speeds at 20 MPa, a full stroke in 4.7 s extending and 6.4 s
+    # retracting by the steady model) is on for 1.25 x those, 5.9 and 8.0 s, where the strokes take about 4.0 and
+    # 5.3 s at 28 MPa: on against the stop for about 1.9 and 2.7 s; the pressure-based one goes off soon after
+    stop = {r["strategy"]: r for r in result["to_stop"]}
+    assert set(stop) == {"time-based, margin 25 %", "time-based, margin 150 %", "pressure + load observer"}
+    assert all(r["n_moves"] == 4 and r["n_arrived"] == 4 for r in stop.values())
+    assert stop["time-based, margin 25 %"]["mean_on_at_stop_s"] > 1.0 > 0.2 > stop["pressure + load observer"]["mean_on_at_stop_s"]
+    assert "Moves to a stop" in page and "moves to a stop" in text
     on_disk = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert on_disk["control"] == result["control"]
 

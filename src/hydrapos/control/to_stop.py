@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.control.compare import (ARRIVED, PRESSURES_MPA, STRATEGIES, Condition, Group, _spread, calibrate_for,
-                                      run_group)
+from hydrapos.control.compare import (ARRIVED, PRESSURES_MPA, STRATEGIES, Condition, Group, Tuning, _spread,
+                                      calibrate_for, run_group)
 from hydrapos.control.controllers import STOP_MARGIN
 from hydrapos.params import Circuit
 from hydrapos.report.figures import pyplot, save
@@ -106,13 +106,32 @@ def _label(strategy: str, margin: float) -> str:
     return f"time-based, margin {100 * margin:g} %" if strategy == "time-based" else strategy
 
 
+def overall(figures: list[dict]) -> list[dict]:
+    """:func:`table`'s rows taken together per circuit and strategy: the moves, how many arrived,
+    the worst rest off the stop [mm], the time on against the stop over the moves that arrived
+    (mean, worst; None where none did) [s], and at each of the supply pressures ``supply_mpa`` the
+    move's mean time [s] (``mean_time_s``)."""
+    out = []
+    for key in dict.fromkeys((r["circuit"], r["strategy"]) for r in figures):
+        sub = [r for r in figures if (r["circuit"], r["strategy"]) == key]
+        arrived = sum(r["n_arrived"] for r in sub)
+        out.append({"circuit": key[0], "strategy": key[1], "n_moves": sum(r["n_moves"] for r in sub),
+                    "n_arrived": arrived, "max_off_stop_mm": max(r["max_off_stop_mm"] for r in sub),
+                    "mean_on_at_stop_s": sum(r["mean_on_at_stop_s"] * r["n_arrived"] for r in sub if r["n_arrived"])
+                    / arrived if arrived else None,
+                    "max_on_at_stop_s": max((r["max_on_at_stop_s"] for r in sub if r["n_arrived"]), default=None),
+                    "supply_mpa": [r["supply_mpa"] for r in sub], "mean_time_s": [r["mean_time_s"] for r in sub]})
+    return out
+
+
 def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGIES, rest: float = 1.0,
                     moves=MOVES_MM, pressures=PRESSURES_MPA, loads_kn=LOADS_KN, margins=MARGINS,
-                    workers: int | None = None) -> list[dict]:
+                    workers: int | None = None, tunings: dict[str, Tuning] | None = None) -> list[dict]:
     """Every strategy's moves to a stop on every circuit (name -> circuit), time-based control
     once per margin of ``margins``; write ``to_stop.csv`` (every move), ``to_stop.json`` (the
     table, the moves and the rest) and ``to_stop.png`` into ``out``; return the table
-    (:func:`table`)."""
+    (:func:`table`). ``tunings``: circuit name -> ``compare.calibrate_for`` of it, where a caller
+    has them (the demo's); the others are calibrated here."""
     import pandas as pd
 
     if not moves:
@@ -122,8 +141,10 @@ def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGI
     workers = workers or min(2, os.cpu_count() or 1)
     runs = [(s, m) for s in strategies for m in (margins if s == "time-based" else (STOP_MARGIN,))]
     with ProcessPoolExecutor(max_workers=workers) if workers > 1 else contextlib.nullcontext() as pool:
-        tunings = dict(zip(circuits, _spread(pool, calibrate_for, [(c, c.pipe_label) for c in circuits.values()],
-                                             desc="calibrate", unit="circuit")))
+        tunings = {k: v for k, v in (tunings or {}).items() if k in circuits}
+        todo = [k for k in circuits if k not in tunings]
+        tunings.update(zip(todo, _spread(pool, calibrate_for, [(circuits[k], circuits[k].pipe_label) for k in todo],
+                                         desc="calibrate", unit="circuit")))
         jobs = [(Group(s, c, conditions(name, c.cylinder.stroke * 1e3, moves, pressures, loads_kn), tunings[name],
                        rest=rest, max_time=MAX_TIME, stop_margin=m),) for name, c in circuits.items() for s, m in runs]
         parts = _spread(pool, run_group, jobs, desc="to the stop", unit="group")

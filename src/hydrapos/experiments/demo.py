@@ -12,10 +12,14 @@
    without a sensor (its partial moves close on the stops), and again keeping the sensor logs'
    delays (a face's cylinder beside one with a sensor: only k and F are its own).
 5. The control comparison (the quick grid, or the full one).
-6. A face whose valves aged apart (``experiments.face.face_study``, on the second core during the
-   control comparison): calibrated per cylinder without a sensor, then learnt at work after more
-   service.
-7. A self-contained HTML report and a summary for the terminal.
+6. Moves to a stop on the main circuit (``control.to_stop``: both full strokes at the grid's six
+   pressures under 0 and 20 kN), time-based control at its two margins against the pressure-based
+   controller with the load observer: whether the piston gets there, how long the valve stays on
+   against the stop, how long the move takes.
+7. A face whose valves aged apart (``experiments.face.face_study``, on the second core during the
+   control comparison and the moves to a stop): calibrated per cylinder without a sensor, then
+   learnt at work after more service.
+8. A self-contained HTML report and a summary for the terminal.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points, format_table, write_report
 from hydrapos.calibration.strokes import points_from_logs, self_calibrate
 from hydrapos.calibration.supply import describe_supply
-from hydrapos.control.compare import calibrate_for, compare, delay_logs, self_calibration_logs
+from hydrapos.control import to_stop
+from hydrapos.control.compare import PRESSURES_MPA, calibrate_for, compare, delay_logs, self_calibration_logs
 from hydrapos.experiments import accuracy
 from hydrapos.experiments.face import DEMO_CYLINDERS, SEED, face_study, plot_face_study
 from hydrapos.experiments.paper import bench_sweep_runs
@@ -39,6 +44,8 @@ from hydrapos.params import load_preset
 from hydrapos.report.html import Report
 
 PRESETS = ("paper-dn20", "paper-dn10")
+STOP_MOVES = ((0.0, None), (None, 0.0))  # the moves to a stop: both full strokes
+STOP_STRATEGIES = ("time-based", "pressure + load observer")
 LOAD = 20e3  # N: the unknown load of half the evaluation runs
 
 
@@ -92,11 +99,11 @@ def _calibrate_circuit(circuit, logs, field):
 
 
 def run_demo(out: Path, full: bool = False, progress=print, conditions=None, sweep_mpa=None,
-             face_cylinders: int = DEMO_CYLINDERS) -> dict:
+             face_cylinders: int = DEMO_CYLINDERS, stop_pressures=PRESSURES_MPA) -> dict:
     """Run the pipeline into folder ``out``; returns the summary (also ``out/summary.json``).
-    ``conditions`` and ``sweep_mpa`` shrink the control grid and the bench sweep, ``face_cylinders``
-    the face (0: none) (tests)."""
-    stages = 6 if face_cylinders else 5
+    ``conditions``, ``sweep_mpa`` and ``stop_pressures`` shrink the control grid, the bench sweep
+    and the moves to a stop, ``face_cylinders`` the face (0: none) (tests)."""
+    stages = 7 if face_cylinders else 6
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -217,14 +224,35 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
                                "mean_error_mm": "mean [mm]", "p95_error_mm": "95th pct [mm]",
                                "max_error_mm": "worst [mm]", "mean_time_s": "mean time [s]"}, 1)
 
+        # 6. moves to a stop, the face still on the second core
+        progress(f"5/{stages} moves to a stop on the simulator ...")
+        t = time.perf_counter()
+        stop_table = to_stop.compare_to_stop({main.name: main}, out / "to-stop", strategies=STOP_STRATEGIES,
+                                             moves=STOP_MOVES, pressures=stop_pressures, workers=1,
+                                             tunings={main.name: tunings[(main.name, 0.0)]} if tunings else None)
+        stop_rows = to_stop.overall(stop_table)
+        timings["moves to a stop"] = time.perf_counter() - t
+        report.heading(f"4. Moves to a stop ({pipe}): does the piston get there, and how long is the valve on against it")
+        report.paragraph(f"Both full strokes ({', '.join(to_stop.describe_moves(STOP_MOVES))}) at "
+                         f"{', '.join(f'{p:g}' for p in stop_pressures)} MPa under 0 and 20 kN. Time-based control "
+                         "holds the valve on for its time at the 20 MPa speed and a margin more (25 %, and 150 %, "
+                         "which gets there at 5 MPa without a load); the pressure-based controller until its "
+                         "estimator detects the stop from the pressures. Arrived: within 1 mm of the stop.")
+        report.table(stop_table, {"strategy": "strategy", "supply_mpa": "supply [MPa]", "n_moves": "moves",
+                                  "n_arrived": "arrived", "max_off_stop_mm": "rest off the stop, worst [mm]",
+                                  "mean_on_at_stop_s": "on at the stop, mean [s]",
+                                  "max_on_at_stop_s": "on at the stop, worst [s]", "mean_time_s": "move, mean [s]"}, 2)
+        report.figure(out / "to-stop" / "to_stop.png", "where each move to a stop came to rest, and how long the "
+                      "valve stayed on against the stop")
+
         face_rows = []
         if face is not None:
-            progress(f"5/{stages} a face of {face_cylinders} cylinders whose valves aged apart (on the second core) ...")
+            progress(f"6/{stages} a face of {face_cylinders} cylinders whose valves aged apart (on the second core) ...")
             t = time.perf_counter()
             study = face.result()
             timings["face (waited for)"] = time.perf_counter() - t
             face_rows = study["rows"]
-            report.heading(f"4. A face of {face_cylinders} DN20 cylinders whose valves aged apart, with no sensor")
+            report.heading(f"5. A face of {face_cylinders} DN20 cylinders whose valves aged apart, with no sensor")
             draws = study["draws"]
             report.paragraph(
                 f"Each cylinder the DN20 circuit with its valve's k x {min(draws['valve_k']):.2f}-{max(draws['valve_k']):.2f}, "
@@ -243,13 +271,13 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
             report.figure(plot_face_study(study, out / "face.png"), "each cylinder's worst error on the unseen runs, "
                           "per calibration")
 
-    # 7. the report
+    # 8. the report
     progress(f"{stages}/{stages} writing the report ...")
     timings["total"] = time.perf_counter() - t_start
     report.heading("Run")
     report.paragraph("Wall time per stage [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), "note")
     result = {"points": point_rows, "estimation": acc_rows, "control_bands": band_rows, "control": summary,
-              "face": face_rows, "timings_s": timings}
+              "to_stop": stop_rows, "face": face_rows, "timings_s": timings}
     (out / "summary.json").write_text(json.dumps(result, indent=2))
     result["report"] = str(report.write(out / "index.html"))
     return result
@@ -275,6 +303,16 @@ def format_summary(result: dict) -> str:
         ok = "met" if b["p95_error_mm"] <= b["target_p95_mm"] else "NOT met"
         lines.append(f"  {b['strategy']:41s} {b['band']:12s} {b['n_runs']:4d} {b['p95_error_mm']:8.1f} "
                      f"{b['max_error_mm']:8.1f} {b['target_p95_mm']:7.0f}  {ok}")
+    if result.get("to_stop"):
+        lines.append("")
+        lines.append("moves to a stop (both full strokes, six pressures, 0 and 20 kN; arrived: within 1 mm):")
+        lines.append(f"  {'strategy':41s} {'arrived':>9s} {'rest off':>9s} {'on at the stop':>15s}  move [s]")
+        lines.append(f"  {'':41s} {'':>9s} {'worst mm':>9s} {'mean / worst s':>15s}  " +
+                     " / ".join(f"{p:g}" for p in result["to_stop"][0]["supply_mpa"]) + " MPa")
+        for r in result["to_stop"]:
+            on = f"{r['mean_on_at_stop_s']:.2f} / {r['max_on_at_stop_s']:.2f}" if r["n_arrived"] else "-"
+            lines.append(f"  {r['strategy']:41s} {r['n_arrived']:>3d} of {r['n_moves']:<3d} {r['max_off_stop_mm']:9.1f} "
+                         f"{on:>15s}  " + " / ".join(f"{t:.1f}" for t in r["mean_time_s"]))
     if result.get("face"):
         lines.append("")
         lines.append("a face whose valves aged apart, no sensor: each cylinder's worst stroke error on unseen runs:")

@@ -38,8 +38,8 @@ class Report:
 
     def table(self, rows: list[dict], columns: dict[str, str] | None = None, digits: int = 2,
               mark: callable = None) -> None:
-        """``rows`` as a table; ``columns`` key -> header (default every key); numbers rounded;
-        ``mark(row)`` -> 'met' / 'miss' / '' colours a row."""
+        """``rows`` as a table; ``columns`` key -> header (default every key); numbers rounded,
+        None as "-"; ``mark(row)`` -> 'met' / 'miss' / '' colours a row."""
         if not rows:
             return
         columns = columns or {k: k for k in rows[0]}
@@ -50,7 +50,9 @@ class Report:
             cells = []
             for k in columns:
                 v = r.get(k, "")
-                if isinstance(v, float):
+                if v is None:
+                    cells.append("<td>-</td>")
+                elif isinstance(v, float):
                     cells.append(f"<td>{v:.{digits}f}</td>")
                 elif isinstance(v, str):
                     cells.append(f'<td class="text">{html.escape(v)}</td>')

@@ -8,9 +8,9 @@ pressure, or under a load against the move, the piston runs slower and may come 
 the stop; above it, the valve stays on against the stop for what the move did not need, and the
 support's cycle is that much longer (the "low system efficiency" of time control the paper
 names). A margin that reaches the stop at the lowest supply (:data:`MARGINS`' second, nearly) is
-that much longer on against it everywhere else. The pressure-based controllers hold the valve on until their estimator sees the stop in
-the pressures (the supply line's drop vanishing). Sensor feedback aims its cut-off at the stop
-and coasts in.
+that much longer on against it everywhere else. The pressure-based controllers hold the valve on
+until their estimator sees the stop in the pressures (the supply line's drop vanishing), sensor
+feedback until its sensor reads the stop.
 
 This runs, on each circuit (its own valve, seed 1), full and partial moves to both stops
 (:data:`MOVES_MM`, the stroke's end given as ``None``) at the grid's six supply pressures under

@@ -263,7 +263,8 @@ def test_the_learner_s_bad_input_is_a_clear_error(face):
 
 def test_estimate_learn_writes_the_face_s_learnt_calibration(face, tmp_path, capsys):
     """`hydrapos estimate FACE --learn FILE` estimates with the k learnt as the log goes and
-    writes them per cylinder; a log without a cylinder column is one line of error."""
+    writes them per cylinder; a log of one cylinder learns against the calibration's full strokes'
+    reference, and without one is one line of error."""
     import pandas as pd
 
     circuits, _, cal, _ = face
@@ -283,11 +284,30 @@ def test_estimate_learn_writes_the_face_s_learnt_calibration(face, tmp_path, cap
     assert b / a == pytest.approx(0.899, abs=0.005)  # the steady model's flow ratio at 18 MPa, to the 3 digits printed
     learnt = Calibration.load(tmp_path / "learnt.toml")
     assert {c for c, _, _ in learnt.cylinders} == set(NAMES)
-    runs[0].to_dataframe().to_csv(tmp_path / "one.csv", index=False)
-    code = main(["estimate", str(tmp_path / "one.csv"), "--calibration", str(tmp_path / "face.toml"), "--pipe",
-                 "DN20", "-o", str(tmp_path / "one.parquet"), "--learn", str(tmp_path / "x.toml")])
+
+    # a log of one cylinder (no cylinder column): its k against the calibration's full strokes' reference,
+    # written as the pipe layout's models; A's and B's apart, their ratio the steady model's again
+    factor = {}
+    for name, r in zip("AB", runs):
+        r.to_dataframe().drop(columns="x_mm").to_csv(tmp_path / f"{name}.csv", index=False)
+        code = main(["estimate", str(tmp_path / f"{name}.csv"), "--calibration", str(tmp_path / "face.toml"), "--pipe",
+                     "DN20", "-o", str(tmp_path / f"{name}.parquet"), "--learn", str(tmp_path / f"{name}.toml")])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        factor[name] = float(re.search(rf"  {name}: extend k x(\S+) \(2 strokes; ", out).group(1))
+        own = Calibration.load(tmp_path / f"{name}.toml")
+        assert not own.cylinders
+        m, face_m = own.model("DN20", "extend"), cal.model("DN20", "extend")
+        assert m.k == pytest.approx(face_m.k * factor[name], rel=1e-3) and m.stroke_k / m.k == pytest.approx(
+            face_m.stroke_k / face_m.k, rel=1e-12)
+    assert factor["B"] / factor["A"] == pytest.approx(0.899, abs=0.005)
+    # ... which a calibration without that reference cannot do: one line of error
+    bare = replace(cal, models={k: replace(m, stroke_k=float("nan"), stroke_lag=float("nan")) for k, m in cal.models.items()})
+    bare.save(tmp_path / "bare.toml")
+    code = main(["estimate", str(tmp_path / "A.csv"), "--calibration", str(tmp_path / "bare.toml"), "--pipe",
+                 "DN20", "-o", str(tmp_path / "x.parquet"), "--learn", str(tmp_path / "x.toml")])
     out, err = capsys.readouterr()
-    assert code != 0 and "needs a `cylinder` column" in err and "Traceback" not in err
+    assert code != 0 and "no `cylinder` column" in err and "full strokes' reference" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) <= 3
 
 

@@ -431,7 +431,8 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
               "supply relation, from `calibrate logs`).")
 @click.option("--learn", "learn_file", type=click.Path(dir_okay=False, path_type=Path),
               help="Learn each cylinder's k from its full strokes as the log goes, estimate with it from each stroke "
-              "on, and write the calibration with the learnt k per cylinder (TOML) here: a face's log.")
+              "on, and write the calibration with the learnt k per cylinder (TOML) here; a log of one cylinder (no "
+              "`cylinder` column): its k against the calibration's full strokes' reference, as the pipe layout's.")
 def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, observe_load, learn_file):
     """Estimate the stroke of a LOG (shared/DATA.md section 1) from its inlet and return
     pressure: stroke, flow, uncertainty, estimated load and fault flags per sample.
@@ -458,12 +459,14 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
     if learn_file is not None:
         from hydrapos.calibration.learning import StrokeLearner
 
-        if logs[0].cylinder is None:
-            raise click.UsageError(f"{log}: --learn learns a face's cylinders apart and needs a `cylinder` column; "
-                                   "this log has none")
+        one = logs[0].cylinder is None  # a log of one cylinder: its k against the calibration's reference
+        if one and not all(np.isfinite(cal.model(pipe, d).stroke_k) for d in ("extend", "retract")):
+            raise click.UsageError(f"{log}: no `cylinder` column, so one cylinder, whose k --learn reads against the "
+                                   f"calibration's full strokes' reference; {cal_file} has none (self-calibrate from "
+                                   "full strokes at two pressures or more: `calibrate logs --self`)")
         # each piston where the log's first estimate puts it: at the retracted stop (the estimator starts at 0)
-        learner = StrokeLearner(cal, pipe, [lg.cylinder for lg in logs], circuit.cylinder.stroke,
-                                logs[0].sample_rate, at_stop=-1)
+        learner = StrokeLearner(cal, pipe, [Path(log).stem] if one else [lg.cylinder for lg in logs],
+                                circuit.cylinder.stroke, logs[0].sample_rate, at_stop=-1)
     estimates = _estimate_logs(logs, lambda names: StrokeEstimator.from_calibration(
         cal, circuit.cylinder.stroke, pipe=pipe, cylinders=names, settings=settings), learner)
     frames = []
@@ -500,7 +503,8 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "
                        f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
     if learner is not None:
-        learnt = learner.calibration_learnt()
+        one = logs[0].cylinder is None
+        learnt = learner.calibration_of_one() if one else learner.calibration_learnt()
         learnt.save(learn_file)
         counts = {d: int(learner.count[d].sum()) for d in learner.count}
         reference = ("the full strokes' reference in the calibration" if all(
@@ -513,7 +517,7 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             own = []
             for d in ("extend", "retract"):
                 if learner.count[d][j]:
-                    now = learnt.cylinders[(c, learner.pipe, d)]
+                    now = learner.factors()[(c, learner.pipe, d)] if one else learnt.cylinders[(c, learner.pipe, d)]
                     change = now.factor / learner.prior[d][j]
                     own.append(f"{d} k x{now.factor:.3f} ({now.n_strokes} strokes; "
                                f"{100 * (change - 1):+.1f} % on the calibration's)")
@@ -558,6 +562,8 @@ def _estimate_logs(logs, make, learner=None) -> list[dict[str, np.ndarray]]:
                      stack(lambda lg: lg.channels["p_out"])))
     names = [[logs[i].cylinder for i in group] for group in groups]
     ests = [make(n) for n in names]
+    if learner is not None:  # (a log of one cylinder: the learner's one)
+        names = [[learner.names[0] if c is None else c for c in n] for n in names]
     if learner is None:
         outs = [est.update(*d) for est, d in zip(ests, data)]
     else:

@@ -376,3 +376,25 @@ class StrokeLearner:
         """The calibration it started from with the learnt factors as its ``[[cylinder]]`` rows."""
         source = self.calibration.source + "; k per cylinder learnt from full strokes in operation"
         return replace(self.calibration, cylinders=self.factors(), source=source)
+
+    def calibration_of_one(self) -> Calibration:
+        """For a learner of one cylinder (a log that names none): the calibration whose pipe
+        layout's models are that cylinder's, each direction's k, its uncertainty and the full
+        strokes' reference ``stroke_k`` times the factor learnt (where a stroke was). Its factors
+        are read against that reference, so the calibration must have it: a lone cylinder has no
+        face to be read against."""
+        if len(self.names) != 1:
+            raise CalibrationError(f"the learner has {len(self.names)} cylinders: their k are rows of "
+                                   "calibration_learnt(), not the pipe layout's")
+        if not all(np.isfinite(m.stroke_k) and np.isfinite(m.stroke_lag) for m in self.models.values()):
+            raise CalibrationError("one cylinder's k is learnt against the calibration's full strokes' reference "
+                                   "(stroke_k_si, stroke_lag_ms), which it has not: self-calibrate from full strokes "
+                                   "at two pressures or more for one")
+        models, own = dict(self.calibration.models), self.factors()
+        for d, m in self.models.items():
+            f = own.get((self.names[0], self.pipe, d))
+            if f is not None and self.count[d][0]:
+                sigma = float(np.hypot(m.k_sigma * f.factor, m.k * np.nan_to_num(f.sigma)))
+                models[(self.pipe, d)] = replace(m, k=m.k * f.factor, k_sigma=sigma, stroke_k=m.stroke_k * f.factor)
+        source = self.calibration.source + f"; k learnt from {self.names[0]}'s full strokes in operation"
+        return replace(self.calibration, models=models, source=source)

@@ -409,5 +409,30 @@ def test_moves_to_a_stop_time_based_falls_short_or_holds_on_the_pressure_based_a
         assert r["n_arrived"] == 1 and r["max_off_stop_mm"] < 2.0 and 0.0 < r["mean_on_at_stop_s"] < 0.2
         r = row["sensor-feedback", p]
         assert r["n_arrived"] == 1 and r["max_off_stop_mm"] < 2.0 and r["mean_on_at_stop_s"] < 0.002
-    assert json.loads((tmp_path / "to_stop.json").read_text())["table"] == table
+    on_disk = json.loads((tmp_path / "to_stop.json").read_text())
+    assert on_disk["table"] == table and on_disk["overall"] == T.overall(table)
     assert (tmp_path / "to_stop.csv").exists() and (tmp_path / "to_stop.png").stat().st_size > 0
+
+
+def test_the_moves_to_a_stop_table_by_hand():
+    """Three moves of one strategy: at 5 MPa one short of its stop by 300 mm (never arrived) and
+    one that arrived and stayed on 0.5 s; at 20 MPa one on 1.0 s. Per pressure: 1 of 2 and 1 of
+    1 arrived, the worst rest 300 and 1 mm, on 0.5 and 1.0 s; together 2 of 3, on (0.5 + 1.0) / 2
+    = 0.75 s, worst 1.0 s; the mean move times (4 + 6) / 2 = 5 s and 3 s."""
+    from hydrapos.control import to_stop as T
+
+    def row(p, short, arrival, on, time):
+        return {"circuit": "c", "strategy": "s", "supply_mpa": p, "abs_error_mm": short, "arrival_s": arrival,
+                "on_at_stop_s": on, "time_s": time, "status": "done"}
+
+    rows = [row(5.0, 300.0, float("nan"), 0.0, 4.0), row(5.0, 0.2, 5.5, 0.5, 6.0), row(20.0, 1.0, 2.0, 1.0, 3.0)]
+    table = T.table(rows)
+    assert [(r["n_arrived"], r["n_moves"], r["max_off_stop_mm"], r["mean_on_at_stop_s"]) for r in table] == [
+        (1, 2, 300.0, 0.5), (1, 1, 1.0, 1.0)]
+    (both,) = T.overall(table)
+    assert (both["n_arrived"], both["n_moves"], both["max_off_stop_mm"]) == (2, 3, 300.0)
+    assert both["mean_on_at_stop_s"] == pytest.approx(0.75) and both["max_on_at_stop_s"] == 1.0
+    assert both["supply_mpa"] == [5.0, 20.0] and both["mean_time_s"] == [5.0, 3.0]
+    none = T.table([row(5.0, 300.0, float("nan"), 0.0, 4.0)])
+    assert none[0]["mean_on_at_stop_s"] is None and T.overall(none)[0]["mean_on_at_stop_s"] is None
+    assert "-" in T.format_table(none)

@@ -129,7 +129,8 @@ def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGI
                     workers: int | None = None, tunings: dict[str, Tuning] | None = None) -> list[dict]:
     """Every strategy's moves to a stop on every circuit (name -> circuit), time-based control
     once per margin of ``margins``; write ``to_stop.csv`` (every move), ``to_stop.json`` (the
-    table, the moves and the rest) and ``to_stop.png`` into ``out``; return the table
+    table, taken together per strategy too, the moves and the rest) and ``to_stop.png`` into
+    ``out``; return the table
     (:func:`table`). ``tunings``: circuit name -> ``compare.calibrate_for`` of it, where a caller
     has them (the demo's); the others are calibrated here."""
     import pandas as pd
@@ -153,7 +154,8 @@ def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGI
     pd.DataFrame(rows).to_csv(out / "to_stop.csv", index=False, float_format="%.4f")
     figures = table(rows)
     (out / "to_stop.json").write_text(json.dumps({"moves_mm": [list(m) for m in moves], "rest_s": rest,
-                                                  "arrived_within_mm": ARRIVED * 1e3, "table": figures}, indent=2))
+                                                  "arrived_within_mm": ARRIVED * 1e3, "table": figures,
+                                                  "overall": overall(figures)}, indent=2))
     _figure(figures, out / "to_stop.png")
     return figures
 

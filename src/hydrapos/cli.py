@@ -704,6 +704,8 @@ def compare_cmd(preset, params_file, quick, sequence, to_stop, rest, out_dir, st
         click.echo(f"moves to a stop ({', '.join(T.describe_moves())}) under {' and '.join(f'{v:g}' for v in T.LOADS_KN)} "
                    f"kN, {rest:g} s at rest before each; arrived: within {T.ARRIVED * 1e3:g} mm of the stop")
         click.echo(T.format_table(figures))
+        click.echo("taken together:")
+        click.echo(T.format_overall(T.overall(figures)))
     else:
         click.echo(format_summary(compare(circuits, out_dir, quick=quick, strategies=strategies or STRATEGIES,
                                           rest=rest)))

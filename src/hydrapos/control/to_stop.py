@@ -102,6 +102,19 @@ def format_table(figures: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def format_overall(rows: list[dict], indent: str = "") -> str:
+    """:func:`overall`'s rows as a table: per circuit and strategy, the moves that arrived, the
+    worst rest off the stop, the time on against it and the move's mean time per pressure."""
+    pressures = " / ".join(f"{p:g}" for p in rows[0]["supply_mpa"]) if rows else ""
+    lines = [f"{indent}{'circuit':11s} {'strategy':42s} {'arrived':>9s} {'rest off':>9s} {'on at the stop':>15s}  move [s]",
+             f"{indent}{'':11s} {'':42s} {'':>9s} {'worst mm':>9s} {'mean / worst s':>15s}  {pressures} MPa"]
+    for r in rows:
+        on = f"{r['mean_on_at_stop_s']:.2f} / {r['max_on_at_stop_s']:.2f}" if r["n_arrived"] else "-"
+        lines.append(f"{indent}{r['circuit']:11s} {r['strategy']:42s} {r['n_arrived']:>3d} of {r['n_moves']:<3d} "
+                     f"{r['max_off_stop_mm']:9.1f} {on:>15s}  " + " / ".join(f"{t:.1f}" for t in r["mean_time_s"]))
+    return "\n".join(lines)
+
+
 def _label(strategy: str, margin: float) -> str:
     return f"time-based, margin {100 * margin:g} %" if strategy == "time-based" else strategy
 

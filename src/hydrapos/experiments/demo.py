@@ -306,13 +306,7 @@ def format_summary(result: dict) -> str:
     if result.get("to_stop"):
         lines.append("")
         lines.append("moves to a stop (both full strokes, six pressures, 0 and 20 kN; arrived: within 1 mm):")
-        lines.append(f"  {'strategy':41s} {'arrived':>9s} {'rest off':>9s} {'on at the stop':>15s}  move [s]")
-        lines.append(f"  {'':41s} {'':>9s} {'worst mm':>9s} {'mean / worst s':>15s}  " +
-                     " / ".join(f"{p:g}" for p in result["to_stop"][0]["supply_mpa"]) + " MPa")
-        for r in result["to_stop"]:
-            on = f"{r['mean_on_at_stop_s']:.2f} / {r['max_on_at_stop_s']:.2f}" if r["n_arrived"] else "-"
-            lines.append(f"  {r['strategy']:41s} {r['n_arrived']:>3d} of {r['n_moves']:<3d} {r['max_off_stop_mm']:9.1f} "
-                         f"{on:>15s}  " + " / ".join(f"{t:.1f}" for t in r["mean_time_s"]))
+        lines.append(to_stop.format_overall(result["to_stop"], "  "))
     if result.get("face"):
         lines.append("")
         lines.append("a face whose valves aged apart, no sensor: each cylinder's worst stroke error on unseen runs:")

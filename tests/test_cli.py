@@ -85,7 +85,8 @@ def test_demo_runs_the_pipeline_into_a_self_contained_report(tmp_path):
     assert "http://" not in page and "https://" not in page and "<script" not in page  # ... nothing fetched
     estimators = {r["estimator"] for r in result["estimation"]}
     assert estimators >= {"self-calibration alone", "self-calibrated, sensor delays", "paper's plain model"}
-    assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "pressure-based",
+    assert {b["strategy"] for b in result["control_bands"]} == {"time-based", "time-based, pressure-scaled",
+                                                                "pressure-based",
                                                                 "pressure + load observer", "self-calibrated + load observer",
                                                                 "self-calibrated, sensor delays + observer",
                                                                 "sensor-feedback"}

@@ -7,7 +7,7 @@ import pytest
 from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs
-from hydrapos.control import PressureBased, SensorFeedback, TimeBased, run_move
+from hydrapos.control import PressureBased, SensorFeedback, TimeBased, run_move, run_moves
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
@@ -80,6 +80,27 @@ def test_time_based_by_hand():
     assert list(c.status) == ["done", "done"] and list(c.switchings) == [1, 1]
 
 
+def test_time_based_scaled_with_the_supply_it_reads_at_rest_by_hand(dn20):
+    """Speeds 0.15 / 0.10 m/s at 20 MPa; 1 s at rest at 5 MPa (p_in exactly 5 MPa): scaled by
+    √(5/20) = 0.5, so 0.3 m extending takes 0.3 / 0.075 = 4.0 s and 0.2 m retracting 0.2 / 0.05 =
+    4.0 s. In closed loop on DN20 at 5 MPa, 0 -> 400 mm without a load: the plain controller is on
+    for 0.4 m / its 20 MPa speed (0.19 m/s by Eq. 15's steady flow: 2.1 s) where the piston moves
+    at 0.089 m/s, about 210 mm short; scaled it is on about twice as long, but the orifice law's
+    0.5 is above the steady model's speed ratio (0.465), so it is on about 7 % too short: about 30
+    mm short, and the start's delay and the chamber's filling take some more (measured 47)."""
+    c = TimeBased(0.9, 0.15, 0.1, n=2, reference_pressure=20e6)
+    for k in range(2000):
+        c.command(k * 5e-4, [0, 0], {"p_in": [5e6, 5e6]})
+    c.start([0.3, 0.3], [0.0, 0.5], t0=1.0)
+    assert c.on_time == pytest.approx([4.0, 4.0])
+    with pytest.raises(ValueError, match="reference_pressure -1 Pa"):
+        TimeBased(0.9, 0.15, 0.1, reference_pressure=-1.0)
+    v = [float(solve(dn20, "extend", 20e6, 0.05e6).speed), float(solve(dn20, "retract", 20e6, 0.05e6).speed)]
+    plain, scaled = (run_moves(Plant(dn20, supply_pressure=5e6, seed=2), TimeBased(0.9, *np.abs(v), **kw), 0.4,
+                               rest=1.0)[0] for kw in ({}, {"reference_pressure": 20e6}))
+    assert -250e-3 < plain.error < -170e-3 and -80e-3 < scaled.error < -20e-3, (plain.error, scaled.error)
+
+
 def test_time_based_holds_a_move_to_a_stop_on_for_its_margin_more():
     # 0 -> the extended stop (0.9 m) at 0.15 m/s: 6.0 s, and 25 % more: 7.5 s; 0.5 m -> the
     # retracted stop at 0.1 m/s: 5.0 s, 6.25 s with the margin, 5.0 s without
@@ -149,7 +170,8 @@ def test_compare_writes_the_documented_summary(dn20, tmp_path):
     summary = compare({"paper-dn20": dn20}, tmp_path, conditions=conds, workers=1)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk == summary
-    assert {s["strategy"] for s in summary} == {"time-based", "pressure-based", "pressure + load observer",
+    assert {s["strategy"] for s in summary} == {"time-based", "time-based, pressure-scaled", "pressure-based",
+                                                 "pressure + load observer",
                                                  "self-calibrated + load observer", "self-calibrated, sensor delays + observer",
                                                  "sensor-feedback"}
     for s in summary:

@@ -713,10 +713,10 @@ def compare_cmd(preset, params_file, quick, sequence, to_stop, rest, out_dir, st
 
 
 def format_summary(summary: list[dict]) -> str:
-    lines = [f"{'strategy':26s} {'supply':>7s} {'runs':>5s} {'mean':>8s} {'p95':>8s} {'max':>8s} {'time':>6s}",
-             f"{'':26s} {'MPa':>7s} {'':>5s} {'mm':>8s} {'mm':>8s} {'mm':>8s} {'s':>6s}"]
+    lines = [f"{'strategy':41s} {'supply':>7s} {'runs':>5s} {'mean':>8s} {'p95':>8s} {'max':>8s} {'time':>6s}",
+             f"{'':41s} {'MPa':>7s} {'':>5s} {'mm':>8s} {'mm':>8s} {'mm':>8s} {'s':>6s}"]
     for s in summary:
-        lines.append(f"{s['strategy']:26s} {s['supply_mpa']:7.1f} {s['n_runs']:5d} {s['mean_error_mm']:8.1f} "
+        lines.append(f"{s['strategy']:41s} {s['supply_mpa']:7.1f} {s['n_runs']:5d} {s['mean_error_mm']:8.1f} "
                      f"{s['p95_error_mm']:8.1f} {s['max_error_mm']:8.1f} {s['mean_time_s']:6.2f}")
     return "\n".join(lines)
 

@@ -48,8 +48,8 @@ from hydrapos.report.figures import pyplot, save
 from hydrapos.sim.plant import Plant, Step
 
 REFERENCE_MPA = 20.0  # where the time-based controller's speeds are measured
-STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer",
-              "self-calibrated, sensor delays + observer", "sensor-feedback")
+STRATEGIES = ("time-based", "time-based, pressure-scaled", "pressure-based", "pressure + load observer",
+              "self-calibrated + load observer", "self-calibrated, sensor delays + observer", "sensor-feedback")
 TRAINING = WORKING_CYCLE  # the identification logs' cycle
 TRAINING_LOAD = 15e3  # N: the loaded identification log's load (none of the grid's loads)
 PRESSURES_MPA = (5.0, 10.0, 15.0, 20.0, 25.0, 31.5)  # the grid's supply pressures
@@ -147,6 +147,8 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
     stroke = circuit.cylinder.stroke
     if strategy == "time-based":
         return TimeBased(stroke, *tuning.speeds, stop_margin=stop_margin, n=n)
+    if strategy == "time-based, pressure-scaled":  # its speeds scaled with the supply it reads at rest
+        return TimeBased(stroke, *tuning.speeds, stop_margin=stop_margin, reference_pressure=REFERENCE_MPA * 1e6, n=n)
     if strategy == "pressure-based":
         return PressureBased(tuning.calibration, stroke, pipe=pipe, n=n)
     if strategy == "pressure + load observer":

@@ -8,7 +8,8 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
 (−1, 0 or +1 each). It runs unchanged against the simulator and, later, real I/O.
 
 - :class:`TimeBased` — today's practice on faces: the valve on for distance / speed, the speed
-  calibrated at one reference pressure (to a stop with a margin more).
+  calibrated at one reference pressure (to a stop with a margin more); optionally scaled with
+  the supply pressure read at rest by the orifice law.
 - :class:`PressureBased` — the paper's method: the stroke estimated from inlet and return
   pressure, the valve off when the estimate plus the predicted run-on (estimated speed × the
   identified off delay, corrected for the estimated load where the load observer runs)
@@ -159,22 +160,47 @@ class Controller:
 STOP_MARGIN = 0.25
 
 
+REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from
+
+
 class TimeBased(Controller):
     """The valve on for |target − x0| / speed, the speed measured once at a reference pressure;
     a target at a stop (0 or the stroke) with ``stop_margin`` more (:data:`STOP_MARGIN`), held
-    on against the stop for whatever the move did not need of it."""
+    on against the stop for whatever the move did not need of it.
+
+    ``reference_pressure`` [Pa] (the supply pressure the speeds were measured at): each move's
+    speeds scaled by √(p_supply / reference), the supply read as the running mean of p_in at rest
+    (over ``REST_TAU``) before the move: the orifice law (Eq. 3) with the whole supply pressure
+    as the drop, what an engineer who logs the supply pressure would do. Assumed: the load, the
+    return pressure, the cylinder's friction and the valve's response are left out, as the
+    plain time-based controller leaves them."""
 
     channels = ("p_in",)
 
     def __init__(self, stroke: float, speed_extend: float, speed_retract: float, stop_margin: float = STOP_MARGIN,
-                 **kw):
+                 reference_pressure: float | None = None, **kw):
         super().__init__(stroke, **kw)
         if not stop_margin >= 0.0:
             raise ValueError(f"stop_margin {stop_margin:g}: must be 0 or more")
-        self.speeds, self.stop_margin = (speed_extend, speed_retract), stop_margin
+        if reference_pressure is not None and not reference_pressure > 0.0:
+            raise ValueError(f"reference_pressure {reference_pressure:g} Pa: must be positive")
+        self.speeds, self.stop_margin, self.reference = (speed_extend, speed_retract), stop_margin, reference_pressure
+        self._rest = np.full(self.n, np.nan)  # the running mean of p_in at rest [Pa]
+        self._t_last = np.nan
+
+    def _observe(self, time, valve_cmd_now, measured):
+        if self.reference is None:
+            return
+        p = _each(measured["p_in"], self.n, float)
+        g = min((time - self._t_last) / REST_TAU, 1.0) if np.isfinite(self._t_last) else 1.0
+        self._t_last = time
+        at_rest = (valve_cmd_now == 0) & np.isfinite(p)
+        self._rest = np.where(at_rest, np.where(np.isfinite(self._rest), self._rest + g * (p - self._rest), p), self._rest)
 
     def _begin(self) -> None:
         speed = np.where(self.direction >= 0, self.speeds[0], self.speeds[1])
+        if self.reference is not None:  # (no reading at rest yet: the reference's speeds)
+            speed = speed * np.sqrt(np.where(self._rest > 0.0, self._rest, self.reference) / self.reference)
         self.on_time = np.abs(self.target - self.x0) / speed * np.where(self.to_stop, 1.0 + self.stop_margin, 1.0)
 
     def _should_stop(self, time, measured):

@@ -116,7 +116,7 @@ def format_overall(rows: list[dict], indent: str = "") -> str:
 
 
 def _label(strategy: str, margin: float) -> str:
-    return f"time-based, margin {100 * margin:g} %" if strategy == "time-based" else strategy
+    return f"{strategy}, margin {100 * margin:g} %" if strategy.startswith("time-based") else strategy
 
 
 def overall(figures: list[dict]) -> list[dict]:
@@ -153,7 +153,7 @@ def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGI
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = workers or min(2, os.cpu_count() or 1)
-    runs = [(s, m) for s in strategies for m in (margins if s == "time-based" else (STOP_MARGIN,))]
+    runs = [(s, m) for s in strategies for m in (margins if s.startswith("time-based") else (STOP_MARGIN,))]
     with ProcessPoolExecutor(max_workers=workers) if workers > 1 else contextlib.nullcontext() as pool:
         tunings = {k: v for k, v in (tunings or {}).items() if k in circuits}
         todo = [k for k in circuits if k not in tunings]

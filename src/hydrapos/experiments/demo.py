@@ -45,7 +45,7 @@ from hydrapos.report.html import Report
 
 PRESETS = ("paper-dn20", "paper-dn10")
 STOP_MOVES = ((0.0, None), (None, 0.0))  # the moves to a stop: both full strokes
-STOP_STRATEGIES = ("time-based", "pressure + load observer")
+STOP_STRATEGIES = ("time-based", "pressure + load observer")  # (`compare --to-stop` runs every strategy)
 LOAD = 20e3  # N: the unknown load of half the evaluation runs
 
 
@@ -208,7 +208,8 @@ def run_demo(out: Path, full: bool = False, progress=print, conditions=None, swe
         report.heading("3. Position control: final error per strategy, in closed loop on the simulator")
         report.paragraph("Each strategy drives the same moves (both directions, targets from other starts) at 5-31.5 "
                          "MPa, with and without a load none of them was calibrated for; time-based control's speeds "
-                         "are measured at 20 MPa without load. The self-calibrated controller's calibration saw no "
+                         "are measured at 20 MPa without load (the pressure-scaled one scales them by the orifice law "
+                         "with the supply it reads at rest). The self-calibrated controller's calibration saw no "
                          "displacement sensor at all (closures between stops). Targets for the pressure-based "
                          "controller: 95th percentile 9 mm at 10-31.5 MPa, 18 mm at 5-10 MPa.")
         report.table(band_rows, {"strategy": "strategy", "band": "band", "n_runs": "runs",

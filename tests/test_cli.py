@@ -124,7 +124,7 @@ ERRORS = [
     (["steady", "--preset", "paper-dn20", "--params", "x.toml", "--p-in", "10"], "not both"),
     (["steady"], "give --p-in or --sweep"),
     (["compare", "--quick", "--out", "unused", "--strategy", "pressure-based", "--strategy", "by-guess"],
-     "unknown strategy 'by-guess' (known: time-based, time-based, pressure-scaled, pressure-based"),
+     "unknown strategy 'by-guess' (known: time-based; time-based, pressure-scaled; pressure-based"),
     (["compare", "--quick", "--out", "unused", "--rest", "-1"], "--rest"),
     (["compare", "--sequence", "--out", "unused", "--rest", "0"], "--rest"),
     (["compare", "--to-stop", "--sequence", "--out", "unused"], "give one of --quick, --sequence and --to-stop"),

@@ -652,7 +652,7 @@ def _known_strategies(ctx, param, value):
 
     unknown = [v for v in value if v not in STRATEGIES]
     if unknown:
-        raise click.BadParameter(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
+        raise click.BadParameter(f"unknown strategy {unknown[0]!r} (known: {'; '.join(STRATEGIES)})")
     return tuple(dict.fromkeys(value))
 
 

@@ -163,7 +163,7 @@ def _controller(strategy: str, circuit: Circuit, tuning: Tuning, pipe: str, n: i
                              run_on_per_load=tuning.run_on_per_load)
     if strategy == "sensor-feedback":
         return SensorFeedback(stroke, tuning.run_on.get(1, 0.05), run_on_retract=tuning.run_on.get(-1), n=n)
-    raise ValueError(f"unknown strategy {strategy!r} (known: {', '.join(STRATEGIES)})")
+    raise ValueError(f"unknown strategy {strategy!r} (known: {'; '.join(STRATEGIES)})")
 
 
 def settled_plant(circuit: Circuit, supply, x0, loads, seed: int) -> Plant:

@@ -675,10 +675,10 @@ def _known_strategies(ctx, param, value):
               help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence or --to-stop, "
                    "their files).")
 @click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
-              help="Run only this strategy, named as in the summary (repeat for several); default all six.")
+              help="Run only this strategy, named as in the summary (repeat for several); default all seven.")
 def compare_cmd(preset, params_file, quick, sequence, to_stop, rest, out_dir, strategies):
-    """Run time-based, pressure-based (with and without the load observer) and sensor-feedback
-    control over a grid of supply pressures, loads, moves, pipe layouts and valve response
+    """Run time-based (plain and scaled with the supply pressure), pressure-based (with and
+    without the load observer, self-calibrated) and sensor-feedback control over a grid of supply pressures, loads, moves, pipe layouts and valve response
     times on the simulator; print the error per strategy and pressure. The full grid (without
     --quick) runs DN10 and DN20 unless a circuit is given; so do --sequence and --to-stop."""
     from hydrapos.control.compare import STRATEGIES, compare

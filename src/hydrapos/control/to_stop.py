@@ -90,6 +90,25 @@ def table(rows: list[dict]) -> list[dict]:
     return out
 
 
+def overall(figures: list[dict]) -> list[dict]:
+    """:func:`table`'s rows taken together per circuit and strategy: the moves, how many arrived,
+    the worst rest off the stop [mm], the time on against the stop over the moves that arrived
+    (mean, worst; None where none did) [s], at each of the supply pressures ``supply_mpa`` the
+    move's mean time [s] (``mean_time_s``), and the moves that ended in a fault."""
+    out = []
+    for key in dict.fromkeys((r["circuit"], r["strategy"]) for r in figures):
+        sub = [r for r in figures if (r["circuit"], r["strategy"]) == key]
+        arrived = sum(r["n_arrived"] for r in sub)
+        out.append({"circuit": key[0], "strategy": key[1], "n_moves": sum(r["n_moves"] for r in sub),
+                    "n_arrived": arrived, "max_off_stop_mm": max(r["max_off_stop_mm"] for r in sub),
+                    "mean_on_at_stop_s": sum(r["mean_on_at_stop_s"] * r["n_arrived"] for r in sub if r["n_arrived"])
+                    / arrived if arrived else None,
+                    "max_on_at_stop_s": max((r["max_on_at_stop_s"] for r in sub if r["n_arrived"]), default=None),
+                    "supply_mpa": [r["supply_mpa"] for r in sub], "mean_time_s": [r["mean_time_s"] for r in sub],
+                    "faults": sum(r["faults"] for r in sub)})
+    return out
+
+
 def format_table(figures: list[dict]) -> str:
     lines = [f"{'circuit':11s} {'strategy':42s} {'supply':>6s} {'arrived':>8s} {'rest off':>9s} "
              f"{'on at the stop':>15s} {'move':>6s}",
@@ -117,24 +136,6 @@ def format_overall(rows: list[dict], indent: str = "") -> str:
 
 def _label(strategy: str, margin: float) -> str:
     return f"{strategy}, margin {100 * margin:g} %" if strategy.startswith("time-based") else strategy
-
-
-def overall(figures: list[dict]) -> list[dict]:
-    """:func:`table`'s rows taken together per circuit and strategy: the moves, how many arrived,
-    the worst rest off the stop [mm], the time on against the stop over the moves that arrived
-    (mean, worst; None where none did) [s], and at each of the supply pressures ``supply_mpa`` the
-    move's mean time [s] (``mean_time_s``)."""
-    out = []
-    for key in dict.fromkeys((r["circuit"], r["strategy"]) for r in figures):
-        sub = [r for r in figures if (r["circuit"], r["strategy"]) == key]
-        arrived = sum(r["n_arrived"] for r in sub)
-        out.append({"circuit": key[0], "strategy": key[1], "n_moves": sum(r["n_moves"] for r in sub),
-                    "n_arrived": arrived, "max_off_stop_mm": max(r["max_off_stop_mm"] for r in sub),
-                    "mean_on_at_stop_s": sum(r["mean_on_at_stop_s"] * r["n_arrived"] for r in sub if r["n_arrived"])
-                    / arrived if arrived else None,
-                    "max_on_at_stop_s": max((r["max_on_at_stop_s"] for r in sub if r["n_arrived"]), default=None),
-                    "supply_mpa": [r["supply_mpa"] for r in sub], "mean_time_s": [r["mean_time_s"] for r in sub]})
-    return out
 
 
 def compare_to_stop(circuits: dict[str, Circuit], out: Path, strategies=STRATEGIES, rest: float = 1.0,

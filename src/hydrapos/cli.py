@@ -455,11 +455,10 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "
                                "calibration has not got; calibrate from logs (`hydrapos calibrate logs`)")
     settings = EstimatorSettings(observe_load=observe_load)
-    learner = None
+    learner, one = None, logs[0].cylinder is None  # (a log of one cylinder: --learn reads its k against the reference)
     if learn_file is not None:
         from hydrapos.calibration.learning import StrokeLearner
 
-        one = logs[0].cylinder is None  # a log of one cylinder: its k against the calibration's reference
         if one and not all(np.isfinite(cal.model(pipe, d).stroke_k) for d in ("extend", "retract")):
             raise click.UsageError(f"{log}: no `cylinder` column, so one cylinder, whose k --learn reads against the "
                                    f"calibration's full strokes' reference; {cal_file} has none (self-calibrate from "
@@ -503,7 +502,6 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "
                        f"95th percentile {np.nanpercentile(err, 95):.1f} mm")
     if learner is not None:
-        one = logs[0].cylinder is None
         learnt = learner.calibration_of_one() if one else learner.calibration_learnt()
         learnt.save(learn_file)
         counts = {d: int(learner.count[d].sum()) for d in learner.count}
@@ -513,11 +511,12 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         click.echo(f"learnt from {counts['extend']} extending and {counts['retract']} retracting full strokes, "
                    f"against {reference} -> {learn_file}")
         changes = []  # each learnt k against the calibration's (its own, or the face's: the learner's prior)
+        factors = learner.factors()
         for j, c in enumerate(learner.names):
             own = []
             for d in ("extend", "retract"):
                 if learner.count[d][j]:
-                    now = learner.factors()[(c, learner.pipe, d)] if one else learnt.cylinders[(c, learner.pipe, d)]
+                    now = factors[(c, learner.pipe, d)]
                     change = now.factor / learner.prior[d][j]
                     own.append(f"{d} k x{now.factor:.3f} ({now.n_strokes} strokes; "
                                f"{100 * (change - 1):+.1f} % on the calibration's)")

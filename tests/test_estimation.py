@@ -862,3 +862,64 @@ def test_the_first_extensions_reading_is_not_the_supply_lines_ringing(dn20, cali
     est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", settings=EstimatorSettings(observe_load=True))
     o = est.update(r.time, r.valve_cmd, r.measured["p_in"], r.measured["p_out"])
     assert abs(o["load"][-1]) < 2.5e3
+
+
+def _small_drop_retractions(evidence, n=8, drop=35e3, arrive=38.0, seed=3):
+    """n retractions at 5 MPa whose supply drop (DN10's at 5 MPa: 35 kPa) is small against the
+    sensor's noise (0.1 MPa, white), until the pistons arrive at ``arrive`` s; the estimate (k
+    large) has reached the stop long before. Returns the times and the flags."""
+    from hydrapos.estimation import EstimatorSettings
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(1, int(42.0 / 0.0005) + 1) * 0.0005
+    rest, cmd = t < 2.0, np.where(t < 2.0, 0.0, -1.0)
+    mean = np.where(rest | (t >= arrive), 5e6, 5e6 - drop)
+    p_in = mean[:, None] + 0.1e6 * rng.standard_normal((len(t), n))
+    fast = FlowModel("X", "retract", "orifice", 0.014137, 0.025447, k=1e-4, force=1e3)  # 0.6 m in ~1 s
+    est = StrokeEstimator(_model("extend"), fast, 0.9, n=n, x0=0.6, settings=EstimatorSettings(stop_evidence=evidence))
+    return t, est.update(t, np.repeat(cmd[:, None], n, 1), p_in, np.zeros_like(p_in))["flags"]
+
+
+def test_a_small_drop_in_noise_is_not_taken_for_a_stop_until_the_stop():
+    """The stop detector asks, besides the filtered drop staying below 30 % of its level for
+    50 ms, for the evidence that the drop has gone: Page's CUSUM of each sample's
+    log-likelihood ratio of "no drop" against "the drop at its level L". On DN10 at 5 MPa the
+    drop (35 kPa) is 1.5 sigma of the 20 ms filter's noise (0.1 MPa * sqrt(0.0005/0.04) =
+    11 kPa), so over a 36 s move the filter alone dips below the threshold for 50 ms now and
+    then: with the evidence not asked for (0) these 8 cylinders, already at the stop in the
+    estimate, take such a dip for the stop or flag a stall before the pistons arrive. With the
+    default (25) none does. At the arrival the evidence grows by L^2/(2 sigma^2) per sample, for
+    L from 35 kPa to the 0.2 s filter's noisy peak (+3 sigma of 3.5 kPa: 46 kPa) 0.061-0.106:
+    25 comes after 236-410 samples, 0.12-0.21 s, beside the filters' own ~0.05-0.1 s: every
+    stop seen within 0.35 s of the arrival."""
+    from hydrapos.estimation import kernel as EK
+
+    arrive = 38.0
+    t, flags = _small_drop_retractions(0.0, arrive=arrive)
+    early = (t < arrive)[:, None] & ((flags & (EK.STOP_DETECTED | EK.STALLED)) > 0)
+    assert early.any()  # the filtered drop alone
+    t, flags = _small_drop_retractions(25.0, arrive=arrive)
+    assert not ((t < arrive)[:, None] & ((flags & (EK.STOP_DETECTED | EK.STALLED)) > 0)).any()
+    seen = np.array([t[np.flatnonzero(flags[:, j] & EK.STOP_DETECTED)[0]] for j in range(flags.shape[1])])
+    assert np.all((seen > arrive) & (seen < arrive + 0.35)), seen - arrive
+
+
+def test_a_large_drop_gives_the_evidence_at_once():
+    """At 20 MPa with a 1 MPa supply drop the log-likelihood ratio of a sample with the drop
+    gone is L^2/(2 sigma^2) = 1e12/2e10 = 50 > 25: the evidence is there at the first sample,
+    and the stop is seen where the filtered drop alone sees it (to the sample)."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    rng = np.random.default_rng(4)
+    t = np.arange(1, 12001) * 0.0005
+    p_in = np.where((t < 2.0) | (t >= 5.0), 20e6, 19e6) + 0.1e6 * rng.standard_normal(len(t))
+    cmd = np.where(t < 2.0, 0.0, 1.0)
+    seen = []
+    for evidence in (0.0, 25.0):
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.5,
+                              settings=EstimatorSettings(stop_evidence=evidence))
+        flags = est.update(t, cmd, p_in, np.zeros_like(t))["flags"]
+        seen.append(np.flatnonzero(flags & EK.STOP_DETECTED))
+    assert seen[0].size == 1 and np.array_equal(seen[0], seen[1])
+    assert 5.0 < t[seen[1][0]] < 5.15

@@ -15,7 +15,8 @@ What it does at each sample (``estimation/kernel.py``):
   it accumulates linearly), and at 100 % of |Δx| through a dropout;
 - a stop detector: in hold the inlet pressure shows the supply pressure; while the piston
   moves the supply line (and the pump's relief characteristic) drop it; when that drop
-  vanishes for ``stop_hold`` during a move, the piston has reached a stop. If the estimate is
+  vanishes for ``stop_hold`` during a move, and the samples' evidence says it has gone
+  (``stop_evidence``: a small drop in noise), the piston has reached a stop. If the estimate is
   within 4σ (or 5 % of the stroke) of that stop, it re-zeros there and σ shrinks to
   ``stop_sigma``; otherwise the cylinder stalled and it is flagged, not moved;
 - faults: a NaN or out-of-range pressure is flagged per sample; the last good flow is held
@@ -52,8 +53,18 @@ class EstimatorSettings:
     - ``p_max`` 40 MPa: the pressure sensors' range (Table 2);
     - ``tau_fast`` 20 ms, ``tau_slow`` 50 ms: filters of the inlet pressure for the stop detector,
       σ of 0.1 MPa noise at 2 kHz falls to about 0.01 MPa;
-    - ``stop_fraction`` 0.3: a stop is a supply drop below 30 % of its level during the move;
-    - ``stop_min_drop`` 0.05 MPa: below this supply drop the signature is too weak to see;
+    - ``stop_fraction`` 0.3: a stop is a supply drop below 30 % of its peak during the move;
+    - ``stop_min_drop`` 0.02 MPa: below this level of the supply drop (the peak of the drop
+      filtered over 0.2 s, past the first 0.5 s) the signature is too weak to trust: about ten
+      times the hold level's own error after a 1 s rest at Table 2's noise (2.2 kPa), and
+      above the level noise alone gives that peak there (3-4 σ of 3.5 kPa);
+    - ``stop_evidence`` 25: and the drop must have gone by the evidence of the samples (the
+      log-likelihood ratio of "no drop" against "the drop at that level", summed by Page's
+      CUSUM, with the noise's scatter at rest before the move). A drop large against the noise
+      gives it at once; DN10's 35 kPa at 5 MPa against 0.1 MPa after 0.12-0.21 s. Against
+      noise alone a 35 kPa drop then passed for a stop twice in 2.6 h of moving (a 25 kPa one
+      7 times; 32 cylinders' 300 s moves, one run), where the filtered drop alone did about
+      once a minute (DN10's 5 MPa retractions: 18 stalls and false stops in 24 moves of 36 s);
     - ``stop_min_time`` 0.3 s: the valve's opening transient and the lines' ringing after it
       (water hammer, ~60 ms period on the presets) are ignored;
     - ``stop_hold`` 50 ms: longer than a half period of that ringing;
@@ -140,10 +151,11 @@ class EstimatorSettings:
     tau_fast: float = 0.02
     tau_slow: float = 0.05
     stop_fraction: float = 0.3
-    stop_min_drop: float = 0.05e6
+    stop_min_drop: float = 0.02e6
     stop_min_time: float = 0.3
     stop_sigma: float = 1e-3
     stop_hold: float = 0.05
+    stop_evidence: float = 25.0
     delay_on: float = 0.035
     delay_off: float = 0.040
     delay_on_retract: float | None = None
@@ -204,6 +216,7 @@ SETTING_COLUMNS = {
     EK.AIR: "compression_air", EK.MODULUS: "compression_modulus", EK.SHARE_E: "compression_share_extend",
     EK.SHARE_R: "compression_share_retract", EK.RELEASE: "compression_release",
     EK.LOAD_MIN_TIME_MID: "load_min_time_mid", EK.LOAD_RAMP: "load_ramp", EK.RUN_HOLD: "run_on_hold",
+    EK.STOP_EVIDENCE: "stop_evidence",
 }
 
 

@@ -20,8 +20,8 @@ from numba import njit, types
  DELAY_OFF_R, SLOPE_ON_E, SLOPE_OFF_E, SLOPE_ON_R, SLOPE_OFF_R, DELAY_P_REF, SUP_A, SUP_B, OBSERVE, LOAD_MAX,
  TAU_HOLD, HOLD_SETTLE, LOAD_FRAC, LOAD_MIN_TIME, LOAD_SIGMA, SUP_ERR, LOAD_STEP, SUP_DROP_ERR, LOAD_OFF_E,
  LOAD_OFF_R, HOLD_MEMORY, HOLD_DRIFT, LOAD_MIN_TIME_R, DELAY_ON_RS, SUP_G_E, SUP_G_R, AIR, MODULUS, SHARE_E,
- SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID, LOAD_RAMP, RUN_HOLD) = range(58)
-N_PARAM = 58
+ SHARE_R, RELEASE, DELAY_ON_EU, LOAD_MIN_TIME_MID, LOAD_RAMP, RUN_HOLD, STOP_EVIDENCE) = range(59)
+N_PARAM = 59
 P_ATM = 101325.0
 # state columns
 (X, SIG, T_LAST, CMD, P_HOLD, P_FILT, D_SLOW, D_PEAK, T_MOVE, AT_STOP, Q_LAST, HAVE_T, HAVE_HOLD, T_BELOW,
@@ -43,7 +43,8 @@ RUN_ON = FILL + 1  # m (signed) the chamber's expansion still carries the piston
 # speed at RUN_HOLD [m/s], the distance integrated since [m], the shape's time constant [s], and
 # how far the output x lags the integrated one [m]
 RUN_DIR, RUN_V, RUN_D, RUN_TAU, RUN_GAP = RUN_ON + 1, RUN_ON + 2, RUN_ON + 3, RUN_ON + 4, RUN_ON + 5
-N_STATE = RUN_GAP + 1
+STOP_LLR = RUN_GAP + 1  # the stop detector's evidence that the drop has gone (a CUSUM of log-likelihood ratios)
+N_STATE = STOP_LLR + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
@@ -58,7 +59,7 @@ SNAPSHOT = 0.1  # s: the load observer keeps what it learnt only this long after
 T_CORR = 0.14  # s: two samples of the filtered drop this far apart are independent (2 x 70 ms)
 MIN_EVIDENCE = 0.2  # s of steady samples (their weights' sum) before a move's evidence counts (its scatter is known)
 POW_SPAN = 0.1  # the power form's Taylor series holds within ±10 % of its anchor
-TAU_LEVEL = 0.2  # s: the load observer's drop level is the peak of the drop filtered this slowly
+TAU_LEVEL = 0.2  # s: the drop's level (the stop detector's, the load observer's) is the peak of the drop filtered this slowly
 MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond which the load has changed
 RELATION_SPAN = 3e6  # Pa of supply pressure over which the supply relation's error changes (an assumption)
 LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
@@ -295,7 +296,7 @@ def _kernel(observer):
             air, modulus, share_e, share_r, release = pr[AIR], pr[MODULUS], pr[SHARE_E], pr[SHARE_R], pr[RELEASE]
             hold_settle, load_frac, load_t0_e, load_t0_r = pr[HOLD_SETTLE], pr[LOAD_FRAC], pr[LOAD_MIN_TIME], pr[LOAD_MIN_TIME_R]
             load_sig, sup_err, drop_err, ramp = pr[LOAD_SIGMA], pr[SUP_ERR], pr[SUP_DROP_ERR], pr[LOAD_RAMP]
-            run_hold = pr[RUN_HOLD]
+            run_hold, evidence = pr[RUN_HOLD], pr[STOP_EVIDENCE]
             var0 = load_sig * load_sig
             observe = observer and sup_a + sup_b > 0.0 and pr[OBSERVE] > 0.0
             st = state[j]
@@ -312,6 +313,8 @@ def _kernel(observer):
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
             run_dir, run_v, run_d, run_tau, run_gap = st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP]
+            llr = st[STOP_LLR]
+            inv_var = 1.0 / max(hold_var, 1.0)  # the samples' scatter at rest before the move (1 Pa² at least)
             for i in range(m):
                 t = time[i]
                 flag = 0
@@ -416,7 +419,9 @@ def _kernel(observer):
                     d_slow = 0.0
                     d_peak = 0.0
                     t_below = 0.0
+                    llr = 0.0
                     if c != 0.0:
+                        inv_var = 1.0 / max(hold_var, 1.0)
                         st[MOVE_FROM_STOP] = at_stop
                         st[LAST_DIR] = c
                         at_stop = 0.0
@@ -466,7 +471,19 @@ def _kernel(observer):
                             d_slow += gain_d[i] * (d - d_slow)
                             if t_move > min_time:
                                 d_peak = max(d_peak, d_slow)
-                            below = (t_move > 2.0 * min_time) & (d < frac * d_peak)
+                            d_lvl += gain_l[i] * (d - d_lvl)
+                            if t_move > LEVEL_FROM:
+                                d_level = max(d_level, d_lvl)
+                            late = t_move > 2.0 * min_time
+                            below = late & (d < frac * d_peak)
+                            if late:
+                                # and the evidence that the drop has gone: per sample the log-likelihood
+                                # ratio of "no drop" against "the drop at its level" (the samples' noise
+                                # Gaussian, white, with the scatter at rest), summed while it grows
+                                # (Page's CUSUM). A drop large against the noise gives it at once; a
+                                # small one (DN10 at 5 MPa: 35 kPa against 0.1 MPa) only over many
+                                # samples, where the filtered drop's brief dips would pass for a stop
+                                llr = max(llr + d_level * inv_var * (0.5 * d_level - (p_hold - pi)), 0.0)
                             # the load observer learns where the move is steady: no command pending,
                             # past the opening's ringing, the drop near its level (so not reaching a
                             # stop). The level is the peak of a slow filter of the drop after the
@@ -477,12 +494,9 @@ def _kernel(observer):
                             steady = keep = False
                             load_t0 = 0.0  # (typed for the loop compiled without the observer)
                             if observe:
-                                d_lvl += gain_l[i] * (d - d_lvl)
                                 load_t0 = load_t0_e if c > 0.0 else load_t0_r
                                 if st[MOVE_FROM_STOP] == 0.0:  # from mid-stroke the chamber fills for longer
                                     load_t0 = max(load_t0, pr[LOAD_MIN_TIME_MID])
-                                if t_move > LEVEL_FROM:
-                                    d_level = max(d_level, d_lvl)
                                 ready = (raw == c) & (t_move > load_t0)
                                 keep = ready & (d >= load_frac * d_level) & (d_slow >= load_frac * d_level)
                                 t_unsteady = 0.0 if keep else t_unsteady + dt
@@ -541,7 +555,7 @@ def _kernel(observer):
                                 else:
                                     q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
                             t_below = t_below + dt if below else 0.0
-                            if d_peak > min_drop and t_below >= stop_hold:
+                            if d_level > min_drop and t_below >= stop_hold and llr >= evidence:
                                 target = stroke if c > 0.0 else 0.0
                                 if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
                                     x = target
@@ -556,6 +570,7 @@ def _kernel(observer):
                                 else:  # far from the stop: a stall, or a false alarm; say so, keep going
                                     flag |= STALLED
                                     t_below = 0.0
+                                    llr = 0.0
                     else:
                         q = q_last  # hold the last good flow through a dropout
                     if q > 0.0:
@@ -613,6 +628,7 @@ def _kernel(observer):
             st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
             st[POW_INV], st[POW_P] = pw_inv, pw_p
             st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP] = run_dir, run_v, run_d, run_tau, run_gap
+            st[STOP_LLR] = llr
         return -1
 
     return run

@@ -569,8 +569,7 @@ def _kernel(observer):
                                         t_snap = 0.0
                                 else:  # far from the stop: a stall, or a false alarm; say so, keep going
                                     flag |= STALLED
-                                    t_below = 0.0
-                                    llr = 0.0
+                                    t_below = 0.0  # (the evidence stays: the drop has gone)
                     else:
                         q = q_last  # hold the last good flow through a dropout
                     if q > 0.0:

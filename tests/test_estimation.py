@@ -923,3 +923,34 @@ def test_a_large_drop_gives_the_evidence_at_once():
         seen.append(np.flatnonzero(flags & EK.STOP_DETECTED))
     assert seen[0].size == 1 and np.array_equal(seen[0], seen[1])
     assert 5.0 < t[seen[1][0]] < 5.15
+
+
+def test_a_noisy_sensor_without_a_drop_arms_no_stop():
+    """With no supply drop at all (the estimate at its stop, the piston not) the drop's level is
+    the peak of noise through the 0.2 s means. For a sensor four times Table 2's (0.4 MPa) their
+    sigma is 0.4 MPa * sqrt(0.0005/0.4) = 14 kPa, and a 30 s move's peak of it (3-4 sigma,
+    40-56 kPa) lies above stop_min_drop (20 kPa): only the noise-relative floor, 5 sigma = 71
+    kPa, keeps the evidence, which noise alone then drives up, from re-zeroing the estimate.
+    A true 150 kPa drop on the same sensor is armed, and its stop seen within 0.5 s: at most
+    L^2/(2 sigma^2) = 1.5e5^2/3.2e11 = 0.07 per sample, 25 after 0.18 s, the level's peak
+    being higher."""
+    from hydrapos.estimation import EstimatorSettings
+    from hydrapos.estimation import kernel as EK
+
+    rng = np.random.default_rng(6)
+    n, arrive = 6, 25.0
+    t = np.arange(1, int(30.0 / 0.0005) + 1) * 0.0005
+    cmd = np.where(t < 2.0, 0.0, -1.0)
+    fast = FlowModel("X", "retract", "orifice", 0.014137, 0.025447, k=1e-4, force=1e3)
+    noise = 0.4e6 * rng.standard_normal((len(t), n))
+    for drop, stops in ((0.0, False), (150e3, True)):
+        mean = np.where((t < 2.0) | (t >= arrive), 5e6, 5e6 - drop)
+        est = StrokeEstimator(_model("extend"), fast, 0.9, n=n, x0=0.6, settings=EstimatorSettings())
+        flags = est.update(t, np.repeat(cmd[:, None], n, 1), mean[:, None] + noise, np.zeros((len(t), n)))["flags"]
+        early = (t < arrive)[:, None] & ((flags & (EK.STOP_DETECTED | EK.STALLED)) > 0)
+        assert not early.any(), drop
+        seen = [np.flatnonzero(flags[:, j] & EK.STOP_DETECTED) for j in range(n)]
+        if stops:
+            assert all(s.size and arrive < t[s[0]] < arrive + 0.5 for s in seen), [t[s[0]] - arrive for s in seen if s.size]
+        else:
+            assert not any(s.size for s in seen)

@@ -56,8 +56,10 @@ class EstimatorSettings:
     - ``stop_fraction`` 0.3: a stop is a supply drop below 30 % of its peak during the move;
     - ``stop_min_drop`` 0.02 MPa: below this level of the supply drop (the peak of the drop
       filtered over 0.2 s, past the first 0.5 s) the signature is too weak to trust: about ten
-      times the hold level's own error after a 1 s rest at Table 2's noise (2.2 kPa), and
-      above the level noise alone gives that peak there (3-4 σ of 3.5 kPa);
+      times the hold level's own error after a 1 s rest at Table 2's noise (2.2 kPa). Nor is
+      a level below 5 σ of those 0.2 s means (σ² = the samples' scatter at rest × dt / 0.4 s:
+      3.5 kPa at Table 2's noise, so 20 kPa decides there), which noise alone gives their peak
+      in a long move (3-4 σ);
     - ``stop_evidence`` 25: and the drop must have gone by the evidence of the samples (the
       log-likelihood ratio of "no drop" against "the drop at that level", summed by Page's
       CUSUM, with the noise's scatter at rest before the move). A drop large against the noise

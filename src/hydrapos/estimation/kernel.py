@@ -63,6 +63,7 @@ TAU_LEVEL = 0.2  # s: the drop's level (the stop detector's, the load observer's
 MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond which the load has changed
 RELATION_SPAN = 3e6  # Pa of supply pressure over which the supply relation's error changes (an assumption)
 LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
+LEVEL_Z = 5.0  # the peak of noise alone through the 0.2 s means over a long move is ~3.5 of their sigma (750 samples of it in 300 s)
 
 
 @njit(cache=True, inline="always")
@@ -555,7 +556,10 @@ def _kernel(observer):
                                 else:
                                     q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
                             t_below = t_below + dt if below else 0.0
-                            if d_level > min_drop and t_below >= stop_hold and llr >= evidence:
+                            # armed by a level the noise alone would not give the 0.2 s means'
+                            # peak (LEVEL_Z of their sigma, sigma^2 = the scatter * dt / (2 TAU_LEVEL))
+                            if t_below >= stop_hold and llr >= evidence and d_level > max(
+                                    min_drop, LEVEL_Z * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL))):
                                 target = stroke if c > 0.0 else 0.0
                                 if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
                                     x = target

@@ -276,6 +276,7 @@ def test_estimate_and_calibrate_delays_commands(dn20, calibration, tmp_path, cap
     df = pd.read_csv(tmp_path / "est.csv")
     assert len(df) == len(r) and {"x_est_mm", "sigma_mm", "flow_est_lpm", "flags", "x_sensor_mm"} <= set(df.columns)
     assert "against the displacement sensor" in out and (tmp_path / "est.png").exists()
+    assert "stall" not in out  # the piston went where the flow said
     # a log without a displacement sensor cannot identify delays: one line, non-zero
     (tmp_path / "nox.csv").write_text("time_s,valve_cmd,p_in_mpa,p_out_mpa\n0,0,20,0\n0.0005,1,19,0.1\n")
     code = main(["calibrate", "delays", str(tmp_path / "nox.csv"), "--calibration", str(tmp_path / "cal.toml"),
@@ -954,3 +955,25 @@ def test_a_noisy_sensor_without_a_drop_arms_no_stop():
             assert all(s.size and arrive < t[s[0]] < arrive + 0.5 for s in seen), [t[s[0]] - arrive for s in seen if s.size]
         else:
             assert not any(s.size for s in seen)
+
+
+def test_estimate_says_where_the_flow_stopped_short_of_any_stop(dn20, calibration, tmp_path, capsys):
+    """A ram blocked mid-stroke (a 2 MN force, far beyond what 20 MPa pushes, from 1.5 s into an
+    extension from the retracted stop: the piston stops near 250 mm by the simulator) takes no
+    flow: the supply drop vanishes far from the stop. The estimate runs on to the stop from
+    there (docs/estimation.md, "Known limits"), so ``estimate`` says that the flow stopped and
+    when: within 0.6 s of the block (the drop gone for 50 ms past the hoses' settling)."""
+    from hydrapos.cli import main
+
+    calibration.save(tmp_path / "cal.toml")
+    r = Plant(dn20, supply_pressure=20e6, seed=3).run(
+        [Step(0, 1.5), Step(1, 1.5), Step(1, 5.0, external_force=2.0e6), Step(0, 1.0)])[0]
+    assert 0.2 < r.true["x"][np.searchsorted(r.time, 6.0)] < 0.3  # blocked
+    r.to_parquet(tmp_path / "blocked.parquet")
+    code = main(["estimate", str(tmp_path / "blocked.parquet"), "--calibration", str(tmp_path / "cal.toml"),
+                 "-o", str(tmp_path / "est.csv")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    line = next(ln for ln in out.splitlines() if "the flow stopped far from any stop" in ln)
+    first = float(line.split("flagged from ")[1].split(" to")[0])
+    assert 3.0 < first < 3.6, line

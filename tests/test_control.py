@@ -160,6 +160,38 @@ def test_supply_collapsing_mid_move_stops_at_the_maximum_on_time(dn20, tuned):
     assert r.final < 0.8
 
 
+class _Obstacle(Plant):
+    """A plant whose piston meets an obstacle at ``at`` [m] while extending: from the first
+    sample past it a 2 MN force (far beyond what the supply pushes) holds the rod."""
+
+    def __init__(self, *a, at=0.35, **kw):
+        super().__init__(*a, **kw)
+        self.at, self.blocked_at = at, None
+
+    def step(self, command, external_force=None):
+        r = super().step(command, 2.0e6 if self.blocked_at is not None else external_force)
+        if self.blocked_at is None and r.true["x"][0] >= self.at:
+            self.blocked_at = float(r.time[0])
+        return r
+
+
+def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned):
+    """An obstacle at 350 mm on the way to 700 mm (DN20, 20 MPa): the flow stops far from any
+    stop, the estimator holds its estimate there (before, it ran on to the target, and the move
+    was "done" 350 mm short of it). The controller switches the valve off ``stall_time`` after
+    the stall is seen (the drop gone for 50 ms past its fall: within 0.2 s of the block), says
+    where, and believes the piston within 20 mm past where the block caught it (what it moves
+    at 0.185 m/s in the detector's 70-90 ms)."""
+    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    r = run_move(plant, ctl, 0.7, settle=0.3)
+    assert r.status == "fault" and "blocked ram" in r.fault, r.fault
+    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
+    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.2
+    assert 0.0 <= ctl.believed_position()[0] - 0.35 < 0.02
+    assert r.final < 0.36
+
+
 def test_compare_writes_the_documented_summary(dn20, tmp_path):
     import json
 

@@ -957,12 +957,84 @@ def test_a_noisy_sensor_without_a_drop_arms_no_stop():
             assert not any(s.size for s in seen)
 
 
+def _extension(p_in_of_t, x0=0.0, end=10.0, **settings):
+    """One extension from ``x0`` (the model of ``_model``, k = 5e-6, F = 10 kN) after 2 s at rest,
+    the inlet pressure a function of time with 0.05 MPa of noise; returns t and the outputs."""
+    from hydrapos.estimation import EstimatorSettings
+
+    rng = np.random.default_rng(8)
+    t = np.arange(1, int(end / 0.0005) + 1) * 0.0005
+    p_in = p_in_of_t(t) + 0.05e6 * rng.standard_normal(len(t))
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=x0, settings=EstimatorSettings(**settings))
+    return t, est.update(t, np.where(t < 2.0, 0.0, 1.0), p_in, np.zeros_like(t))
+
+
+def test_a_flow_stopped_far_from_the_stop_holds_the_estimate():
+    """A ram blocked mid-stroke: the 1 MPa drop of a 20 MPa supply vanishes at 3 s, far from
+    the stop. By hand the estimate moves at Q/A2 = 5e-6 * sqrt(0.025447 * 19e6 - 1e4) / 0.025447
+    = 0.1352 m/s from the valve's opening (35 ms): 0.1305 m at 3 s. The stop is 0.77 m on, far
+    beyond 4 sigma (1.3 mm), 5 % of the stroke (45 mm) and what a load of 30 kN (2 x load_sigma)
+    would have added ((1 + 3e4/473.5e3)^0.5 - 1 = 3.1 %: 4 mm): a stall. The estimate holds where
+    the stall was seen (after the filtered drop's 50 ms below 30 %: within 0.1 s, 13.5 mm),
+    flagged to the end, never re-zeroed at the stop it would otherwise run on to."""
+    from hydrapos.estimation import kernel as EK
+
+    t, out = _extension(lambda t: np.where((t >= 2.0) & (t < 3.0), 19e6, 20e6))
+    at_3 = out["x"][np.searchsorted(t, 3.0)]
+    assert abs(at_3 - 0.1305) < 2e-3
+    assert 0.0 <= out["x"][-1] - at_3 < 0.0135
+    stalled = np.flatnonzero(out["flags"] & EK.STALLED)
+    assert 3.0 < t[stalled[0]] < 3.1 and stalled[-1] == len(t) - 1 and stalled.size == len(t) - stalled[0]
+    assert not (out["flags"] & EK.STOP_DETECTED).any()
+    assert out["flow"][-1] == 0.0
+
+
+def test_a_dip_that_was_no_stall_gives_back_what_it_held():
+    """The same drop gone for 70 ms only (3.00-3.07 s), then back: the stall the detector calls
+    at ~3.05 s ends once the drop's 0.2 s means are back near its level, and the distance the
+    model's flow integrated meanwhile is restored, so the estimate at 4 s is the one without the
+    dip to within what the dip's own higher flow adds (70 ms at Q(20 MPa) - Q(19 MPa) = 3.5 mm/s:
+    0.25 mm). The stall lasted long enough for the restore to matter (over 5 mm held)."""
+    from hydrapos.estimation import kernel as EK
+
+    t, dip = _extension(lambda t: np.where((t >= 2.0) & ((t < 3.0) | (t >= 3.07)), 19e6, 20e6), end=4.0)
+    _, plain = _extension(lambda t: np.where(t >= 2.0, 19e6, 20e6), end=4.0)
+    stalled = np.flatnonzero(dip["flags"] & EK.STALLED)
+    assert stalled.size and (t[stalled[-1]] - t[stalled[0]]) * 0.1352 > 5e-3
+    assert abs(dip["x"][-1] - plain["x"][-1]) < 0.5e-3
+
+
+def test_a_stop_the_estimate_lags_is_taken_within_an_unknown_load_s_reach():
+    """An estimate behind a piston that an unknown load helped along: at 5 MPa the drop (0.1
+    MPa) vanishes at 7 s, when by hand the estimate is 0.5 + 0.06654 m/s * (7 - 2.035 s) = 0.830
+    m (Q/A2 = 5e-6 * sqrt(0.025447 * 4.9e6 - 1e4) / 0.025447), 70 mm short of the stop: beyond
+    4 sigma (13 mm) and 5 % of the stroke (45 mm), within what 30 kN helping (2 x load_sigma)
+    would have added to its 0.33 m ((1 + 3e4/114.7e3)^0.5 - 1 = 12.3 %: 41 mm; 86 mm in all):
+    the stop, re-zeroed at once (the old rule waited for the estimate to run on to 45 mm from it:
+    0.38 s more). Assuming loads of 1 kN at most (0.29 %, 1 mm: 46 mm) it is a stall."""
+    from hydrapos.estimation import kernel as EK
+
+    def p_in(t):
+        return np.where((t >= 2.0) & (t < 7.0), 4.9e6, 5e6)
+
+    t, out = _extension(p_in, x0=0.5, end=9.0)
+    assert abs(out["x"][np.searchsorted(t, 7.0)] - 0.830) < 2e-3
+    seen = np.flatnonzero(out["flags"] & EK.STOP_DETECTED)
+    assert seen.size == 1 and 7.0 < t[seen[0]] < 7.15 and out["x"][-1] == 0.9
+    assert not (out["flags"] & EK.STALLED).any()
+    t, out = _extension(p_in, x0=0.5, end=9.0, load_sigma=1e3)
+    assert not (out["flags"] & EK.STOP_DETECTED).any() and (out["flags"][-1] & EK.STALLED)
+    assert out["x"][-1] < 0.845
+
+
 def test_estimate_says_where_the_flow_stopped_short_of_any_stop(dn20, calibration, tmp_path, capsys):
     """A ram blocked mid-stroke (a 2 MN force, far beyond what 20 MPa pushes, from 1.5 s into an
     extension from the retracted stop: the piston stops near 250 mm by the simulator) takes no
-    flow: the supply drop vanishes far from the stop. The estimate runs on to the stop from
-    there (docs/estimation.md, "Known limits"), so ``estimate`` says that the flow stopped and
-    when: within 0.6 s of the block (the drop gone for 50 ms past the hoses' settling)."""
+    flow: the supply drop vanishes far from the stop (650 mm, where a 30 kN load would explain
+    some 50 mm at 20 MPa). ``estimate`` says that the flow stopped and when: within 0.6 s of the
+    block (the drop gone for 50 ms past the hoses' settling); the estimate holds where the stall
+    was seen, past where it was when the block came by what the piston moves (0.185 m/s) in the
+    drop's fall and the detector's 50 ms, 13-17 mm: under 20 mm (before, it ran on to the stop)."""
     from hydrapos.cli import main
 
     calibration.save(tmp_path / "cal.toml")
@@ -977,3 +1049,8 @@ def test_estimate_says_where_the_flow_stopped_short_of_any_stop(dn20, calibratio
     line = next(ln for ln in out.splitlines() if "the flow stopped far from any stop" in ln)
     first = float(line.split("flagged from ")[1].split(" to")[0])
     assert 3.0 < first < 3.6, line
+    import pandas as pd
+
+    est = pd.read_csv(tmp_path / "est.csv")
+    x = est["x_est_mm"].to_numpy()
+    assert 0.0 <= x[np.searchsorted(r.time, 6.0)] - x[np.searchsorted(r.time, 3.0)] < 20.0

@@ -498,10 +498,10 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         click.echo(f"{lead}; final stroke {df['x_est_mm'].iloc[-1]:.1f} +/- {df['sigma_mm'].iloc[-1]:.1f} mm, "
                    f"{int(df['flag_stop_detected'].sum())} stops detected, {int(df['flag_bad_sample'].sum())} bad samples{own}")
         stalls = df["time_s"][df["flag_stalled"]]
-        if len(stalls):  # a blocked ram, or an estimate behind the piston at its stop: the estimate runs on to the stop
+        if len(stalls):  # a blocked ram (or an estimate behind its piston further than a load explains)
             click.echo(f"  {'  ' if len(logs) > 1 else ''}the flow stopped far from any stop (stalled: {len(stalls)} "
-                       f"samples flagged from {stalls.iloc[0]:.2f} to {stalls.iloc[-1]:.2f} s): the estimate runs on "
-                       f"from there, and a stop it then reaches is not proof that the piston did")
+                       f"samples flagged from {stalls.iloc[0]:.2f} to {stalls.iloc[-1]:.2f} s): the estimate held "
+                       f"there, not taken to the stop; a blocked ram, or a load far beyond the calibration's")
         if "x_sensor_mm" in df:
             err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "

@@ -19,6 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from hydrapos.calibration.model import Calibration, CalibrationError
+from hydrapos.estimation import kernel as EK
 from hydrapos.estimation.estimator import EstimatorSettings, StrokeEstimator
 from hydrapos.io.tables import Log
 from hydrapos.sim.plant import Step
@@ -43,10 +44,12 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
     """For each candidate (delay_on, delay_off) of ``pairs`` (one for both directions), per
     direction (+1, −1; ``OWN_START`` for the moves with a start of their own): the sum of the
     squared stroke errors [m²] and their number over every sample of its moves, from each move's
-    command to the next move, relative to the error the move started with. The candidates run as
+    command to the next move, relative to the error the move started with (NaN for a candidate
+    under which the estimator takes a stop the sensor shows for a stall). The candidates run as
     the columns of one estimator (``BLOCK`` at a time)."""
     n = len(pairs)
     out = {d: (np.zeros(n), np.zeros(n)) for d in (1, -1, 2, -2)}
+    wrong = np.zeros(n, dtype=bool)
     settings = base or EstimatorSettings()
     for log in logs:
         x = log.channels["x"]
@@ -65,7 +68,8 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
             o = est.update_by_cylinder(log.time, *(np.broadcast_to(a, (len(cols), len(a))) for a in
                                                    (cmd, log.channels["p_in"], log.channels["p_out"])))
             err = o["x"] - x
-            stopped = (o["flags"] & 2) != 0
+            stopped = (o["flags"] & EK.STOP_DETECTED) != 0
+            stalled = (o["flags"] & EK.STALLED) != 0
             for a, b in zip(bounds[:-1], bounds[1:]):
                 if cmd[a] == 0:
                     continue  # holds
@@ -82,9 +86,15 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
                 good = np.isfinite(window)
                 sq, count = np.where(good, window, 0.0) ** 2 @ np.ones(window.shape[1]), good.sum(axis=1)
                 keep = ~stopped[:, a:b].any(axis=1)  # moves that end on a stop are left out (the stop re-zeros them)
+                # a candidate that leaves its estimate so far behind that it takes the piston's stop
+                # (by the sensor) for a stall is none: it would never be re-zeroed there
+                if min(x[b - 1], stroke - x[b - 1]) < AT_STOP:
+                    wrong[k:k + len(cols)] |= stalled[:, b - 1]
                 for group, mask in ((OWN_START[d], keep & own_start), (d, keep & ~own_start)):
                     out[group][0][k:k + len(cols)] += np.where(mask, sq, 0.0)
                     out[group][1][k:k + len(cols)] += np.where(mask, count, 0)
+    for sq, _ in out.values():
+        sq[wrong] = np.nan
     return out
 
 

@@ -22,7 +22,9 @@ from 0, where a sensor clips a tank pressure) de-energises that valve and latche
 ``fault``; a target short of a stop is never driven into (targets must lie inside the stroke,
 and every cut-off aims at the target); a target at a stop is a move to it (pressure-based: on
 until the estimator detects the stop, as a face drives its cylinders home; time-based: on for
-its time and a margin more; sensor feedback: on until its sensor reads the stop).
+its time and a margin more; sensor feedback: on until its sensor reads the stop). The
+pressure-based controller also de-energises a move whose flow has stopped far from any stop for
+``stall_time`` (a blocked ram: the estimator holds its estimate there) and reports where.
 """
 
 from __future__ import annotations
@@ -142,6 +144,11 @@ class Controller:
         self.status[late] = "fault"
         self.fault[late] = f"the move exceeded its maximum on-time {self.max_on_time:g} s"
         going = moving & ~faulted & ~late
+        words = self._trouble(time)
+        if words is not None:
+            stuck = going & (words != "")
+            self.status[stuck], self.fault[stuck] = "fault", words[stuck]
+            going &= ~stuck
         stop = going & self._should_stop(time, measured)
         self.status[stop] = "done"
         self.switchings[stop] += 1
@@ -149,6 +156,11 @@ class Controller:
 
     def _observe(self, time: float, valve_cmd_now: np.ndarray, measured: dict) -> None:
         """Subclass hook: every sample, moving or not (estimators keep integrating)."""
+
+    def _trouble(self, time: float) -> np.ndarray | None:
+        """Subclass hook: per cylinder what its own judgement finds wrong with the move ('' where
+        nothing; None where nothing for any): that valve is de-energised and the words reported."""
+        return None
 
     def _should_stop(self, time: float, measured: dict) -> np.ndarray:
         raise NotImplementedError
@@ -159,6 +171,11 @@ class Controller:
 #: sets its own, and a margin short of the speed's fall at a low supply leaves the piston short)
 STOP_MARGIN = 0.25
 
+
+#: how long the flow must stay stopped far from any stop before the pressure-based controller takes it
+#: for a blocked ram and switches the valve off: past the 50-80 ms the estimator needs to call it a
+#: stall, and past the few tenths of a second a dip that was none takes to end (estimation/kernel.py, RESUME)
+STALL_TIME = 0.5
 
 REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from
 
@@ -237,11 +254,18 @@ class PressureBased(_CutOff):
     off, as a face drives its cylinders to their stops; the maximum on-time still bounds it.
     ``learn``: each cylinder's k learnt from those full strokes as it works
     (:class:`hydrapos.calibration.learning.StrokeLearner` on every sample, at ``sample_rate``),
-    the estimator given it after each; :attr:`learner` holds what was learnt."""
+    the estimator given it after each; :attr:`learner` holds what was learnt.
+
+    A move whose flow stops far from any stop (the estimator's ``stalled`` flag: the drop gone
+    where neither the estimate's uncertainty nor an unknown load can put the stop) for
+    ``stall_time`` [s] is a blocked ram: the valve goes off and the move is a fault that says
+    where. Pushing on would change nothing the pressures could see, and the estimate, held at the
+    stall, would never reach the target."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
                  observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None,
-                 cylinders=None, learn: bool = False, sample_rate: float = 2000.0, **kw):
+                 cylinders=None, learn: bool = False, sample_rate: float = 2000.0,
+                 stall_time: float = STALL_TIME, **kw):
         n = kw.setdefault("n", 1 if cylinders is None else len(cylinders))
         settings = EstimatorSettings(observe_load=observe_load)
         self.estimator = StrokeEstimator.from_calibration(calibration, stroke, pipe=pipe, n=n, cylinders=cylinders,
@@ -262,6 +286,10 @@ class PressureBased(_CutOff):
         self._x = np.zeros(n)
         self._v = np.zeros(n)
         self._stopped = np.zeros(n, dtype=bool)  # the stop detected in this move
+        if not stall_time > 0.0:
+            raise ValueError(f"stall_time {stall_time:g} s: must be positive")
+        self.stall_time = stall_time
+        self._stall_since = np.full(n, np.nan)  # when the flow last stopped far from any stop
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
@@ -287,11 +315,24 @@ class PressureBased(_CutOff):
         area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
         self._v = d * o["flow"][0] / area
         self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
+        stalled = (o["flags"][0] & EK.STALLED) > 0
+        self._stall_since = np.where(stalled, np.where(np.isnan(self._stall_since), time, self._stall_since), np.nan)
         if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 
     def _position_speed(self, time, measured):
         return self._x, self._v
+
+    def _trouble(self, time):
+        stuck = time - self._stall_since >= self.stall_time  # (NaN compares false)
+        if not stuck.any():
+            return None
+        words = np.full(self.n, "", dtype=object)
+        for i in np.flatnonzero(stuck):
+            words[i] = (f"the flow stopped at {self._x[i] * 1e3:.0f} mm (estimated), "
+                        f"{abs(self.target[i] - self._x[i]) * 1e3:.0f} mm short of the target and far from any "
+                        f"stop, for {self.stall_time:g} s: a blocked ram")
+        return words
 
     def _should_stop(self, time, measured):
         return np.where(self.to_stop, self._stopped, self._cut_off())

@@ -44,7 +44,10 @@ RUN_ON = FILL + 1  # m (signed) the chamber's expansion still carries the piston
 # how far the output x lags the integrated one [m]
 RUN_DIR, RUN_V, RUN_D, RUN_TAU, RUN_GAP = RUN_ON + 1, RUN_ON + 2, RUN_ON + 3, RUN_ON + 4, RUN_ON + 5
 STOP_LLR = RUN_GAP + 1  # the stop detector's evidence that the drop has gone (a CUSUM of log-likelihood ratios)
-N_STATE = STOP_LLR + 1
+STALL = STOP_LLR + 1  # 1 while the move is stalled: the drop gone far from the stop, the flow held at 0
+X_START = STALL + 1  # m: the estimate where the move began
+HELD = X_START + 1  # m: the distance the model's flow would have moved a stalled piston (restored if it was a dip)
+N_STATE = HELD + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
@@ -64,6 +67,15 @@ MATCH = 2.0  # standard deviations of a move's evidence about the prior beyond w
 RELATION_SPAN = 3e6  # Pa of supply pressure over which the supply relation's error changes (an assumption)
 LEVEL_FROM = 0.5  # s into a move before that peak is taken: past the hoses' filling, whose swings would set it high
 LEVEL_Z = 5.0  # the peak of noise alone through the 0.2 s means over a long move is ~3.5 of their sigma (750 samples of it in 300 s)
+# a stop detected short of the estimate's reach may be the stop all the same, the estimate behind a
+# piston that a load it does not know helped along: it is taken for the stop within how far a load of
+# STALL_LOAD_Z of the load's spread (the observer's posterior, else ``load_sigma``: 2 x 15 kN, the
+# loads assumed on a support) would have carried the piston ahead (``_lag``); beyond that, a stall
+STALL_LOAD_Z = 2.0
+# a stall ends when the drop's 0.2 s means are back at RESUME of its level (less LEVEL_Z of their
+# noise): they fall to ~0.7 of it in the stop detector's 50-80 ms, and a dip in the drop that was
+# no stall brings them back within a few tenths of a second (its held distance then restored)
+RESUME = 0.9
 
 
 @njit(cache=True, inline="always")
@@ -168,6 +180,18 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
         return k * math.sqrt(drive), inv_d0, p0
     p, inv_d0, p0 = _power(drive, n, inv_d0, p0)
     return k * p, inv_d0, p0
+
+
+@njit(cache=True, inline="always")
+def _lag(dist, s_move, n, load_sd):
+    """How far [m] a piston can be ahead of an estimate that integrated ``dist`` [m] of flow
+    Q = k·drive^n, its sensitivity to the load ``s_move`` [m/N] (-n·∫dx/drive): a load
+    STALL_LOAD_Z·``load_sd`` [N] beyond the estimate's, helping, scales every sample's flow by
+    (1 + ΔL/drive)^n; the move's drive is taken as one, n·dist/|s_move| (its harmonic mean
+    over the distance)."""
+    if dist <= 0.0 or s_move == 0.0:
+        return 0.0
+    return dist * (math.exp(n * math.log1p(STALL_LOAD_Z * load_sd * abs(s_move) / (n * dist))) - 1.0)
 
 
 @njit(cache=True, inline="always")
@@ -314,7 +338,7 @@ def _kernel(observer):
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
             run_dir, run_v, run_d, run_tau, run_gap = st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP]
-            llr = st[STOP_LLR]
+            llr, stall = st[STOP_LLR], st[STALL]
             inv_var = 1.0 / max(hold_var, 1.0)  # the samples' scatter at rest before the move (1 Pa² at least)
             for i in range(m):
                 t = time[i]
@@ -329,7 +353,7 @@ def _kernel(observer):
                     cmd_raw = raw
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
-                    run_dir = c if raw == 0.0 and at_stop == 0.0 else 0.0  # a valve-off: the run-on begins
+                    run_dir = c if raw == 0.0 and at_stop == 0.0 and stall == 0.0 else 0.0  # a valve-off: the run-on begins
                     run_d = run_gap = 0.0
                 c_new = c
                 if raw != c:
@@ -399,7 +423,7 @@ def _kernel(observer):
                         # does: the move's first flow fills the compression (FILL) before x moves,
                         # and the expansion comes over RUN_ON_TAU after the valve-off, not at once
                         p_h = p_hold if have_hold > 0.0 else 0.0
-                        if c != 0.0 and at_stop == 0.0:
+                        if c != 0.0 and at_stop == 0.0 and stall == 0.0:  # (a stalled piston runs on no further)
                             filled = _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e) - st[FILL]
                             st[RUN_ON] = c * release * max(filled, 0.0)
                         if c_new != 0.0:
@@ -421,8 +445,10 @@ def _kernel(observer):
                     d_peak = 0.0
                     t_below = 0.0
                     llr = 0.0
+                    stall = 0.0
                     if c != 0.0:
                         inv_var = 1.0 / max(hold_var, 1.0)
+                        st[X_START] = x
                         st[MOVE_FROM_STOP] = at_stop
                         st[LAST_DIR] = c
                         at_stop = 0.0
@@ -555,13 +581,33 @@ def _kernel(observer):
                                     q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
                                 else:
                                     q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
-                            t_below = t_below + dt if below else 0.0
+                            if stall > 0.0:
+                                t_below += dt  # (the stall's duration)
+                                # the drop's 0.2 s means back at its level (less their noise's peak): the
+                                # flow goes on. A supply line's ringing after a blocked ram (5-6 Hz on
+                                # DN20) swings the drop about 0 and its 0.2 s means far less
+                                if d_lvl >= RESUME * d_level - LEVEL_Z * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL)):
+                                    if t_below <= 2.0 * TAU_LEVEL:  # a dip, not a stall: the piston moved on meanwhile
+                                        x = min(max(x + c * st[HELD], 0.0), stroke)
+                                        sig += sig_rel * st[HELD]
+                                    stall = llr = t_below = st[HELD] = 0.0
+                                else:  # the piston stands: the model's flow is held aside
+                                    flag |= STALLED
+                                    st[HELD] += q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
+                                    q = q_last = 0.0
+                            else:
+                                t_below = t_below + dt if below else 0.0
                             # armed by a level the noise alone would not give the 0.2 s means'
                             # peak (LEVEL_Z of their sigma, sigma^2 = the scatter * dt / (2 TAU_LEVEL))
-                            if t_below >= stop_hold and llr >= evidence and d_level > max(
+                            if stall == 0.0 and t_below >= stop_hold and llr >= evidence and d_level > max(
                                     min_drop, LEVEL_Z * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL))):
                                 target = stroke if c > 0.0 else 0.0
-                                if abs(x - target) <= max(4.0 * sig, 0.05 * stroke):
+                                # within the estimate's own 4 sigma (or 5 % of the stroke) of the stop,
+                                # or where a load it does not know could have carried the piston ahead
+                                load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
+                                reach = max(4.0 * sig, 0.05 * stroke) + _lag(abs(x - st[X_START]), s_move,
+                                                                              n_e if c > 0.0 else n_r, load_sd)
+                                if abs(x - target) <= reach:
                                     x = target
                                     st[FILL] = 0.0
                                     sig = stop_sig
@@ -571,9 +617,14 @@ def _kernel(observer):
                                     if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
                                         load = _take_back(st, dt, var0)
                                         t_snap = 0.0
-                                else:  # far from the stop: a stall, or a false alarm; say so, keep going
+                                elif raw == c:  # far from the stop: a stall (a blocked ram), or a false
+                                    # alarm: the estimate holds until the drop is back; say so
                                     flag |= STALLED
-                                    t_below = 0.0  # (the evidence stays: the drop has gone)
+                                    stall = 1.0
+                                    llr = t_below = st[HELD] = 0.0
+                                    q = q_last = 0.0
+                                else:  # the valve closing on a command ends the drop, not the flow: it runs on
+                                    t_below = 0.0
                     else:
                         q = q_last  # hold the last good flow through a dropout
                     if q > 0.0:
@@ -582,7 +633,7 @@ def _kernel(observer):
                             taken = min(st[FILL], dx)
                             st[FILL] -= taken
                             dx -= taken
-                        if observe and good:  # the move's sensitivity of x to the load, dx/dload
+                        if good:  # the move's sensitivity of x to the load, dx/dload (the observer's, the stop's reach)
                             if c > 0.0:
                                 drive = ain_e * pi - aout_e * po - f_e - load
                                 s_move -= n_e * dx / drive
@@ -631,7 +682,7 @@ def _kernel(observer):
             st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
             st[POW_INV], st[POW_P] = pw_inv, pw_p
             st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP] = run_dir, run_v, run_d, run_tau, run_gap
-            st[STOP_LLR] = llr
+            st[STOP_LLR], st[STALL] = llr, stall
         return -1
 
     return run

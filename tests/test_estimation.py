@@ -1009,7 +1009,8 @@ def test_a_stop_the_estimate_lags_is_taken_within_an_unknown_load_s_reach():
     MPa) vanishes at 7 s, when by hand the estimate is 0.5 + 0.06654 m/s * (7 - 2.035 s) = 0.830
     m (Q/A2 = 5e-6 * sqrt(0.025447 * 4.9e6 - 1e4) / 0.025447), 70 mm short of the stop: beyond
     4 sigma (13 mm) and 5 % of the stroke (45 mm), within what 30 kN helping (2 x load_sigma)
-    would have added to its 0.33 m ((1 + 3e4/114.7e3)^0.5 - 1 = 12.3 %: 41 mm; 86 mm in all):
+    would have added to its 0.33 m ((1 + 3e4/114.7e3)^0.5 - 1 = 12.3 %: 41 mm; 86 mm in all; the
+    drive from the move's mean flow, the 35 ms opening in its time, 1.4 % lower: 41.5 mm):
     the stop, re-zeroed at once (the old rule waited for the estimate to run on to 45 mm from it:
     0.38 s more). Assuming loads of 1 kN at most (0.29 %, 1 mm: 46 mm) it is a stall."""
     from hydrapos.estimation import kernel as EK

@@ -17,8 +17,12 @@ What it does at each sample (``estimation/kernel.py``):
   moves the supply line (and the pump's relief characteristic) drop it; when that drop
   vanishes for ``stop_hold`` during a move, and the samples' evidence says it has gone
   (``stop_evidence``: a small drop in noise), the piston has reached a stop. If the estimate is
-  within 4σ (or 5 % of the stroke) of that stop, it re-zeros there and σ shrinks to
-  ``stop_sigma``; otherwise the cylinder stalled and it is flagged, not moved;
+  within 4σ (or 5 % of the stroke) of that stop, or within what an unknown load of twice
+  ``load_sigma`` (the observer's posterior where it runs) would have carried the piston ahead,
+  it re-zeros there and σ shrinks to ``stop_sigma``; otherwise the cylinder stalled (a blocked
+  ram): it is flagged, and the estimate holds while the drop stays gone (what the model's flow
+  would have integrated meanwhile is restored if the drop comes back within 0.4 s: a dip, no
+  stall);
 - faults: a NaN or out-of-range pressure is flagged per sample; the last good flow is held
   and the uncertainty grows; no sample is dropped, reordered or invented.
 """
@@ -121,7 +125,8 @@ class EstimatorSettings:
       retraction's in opposite directions, so moves of both directions tell them apart) and of
       the supply relation's error in each direction (one for every move of a direction at a
       supply pressure, so a changed load shows against it; docs/estimation.md): the prior (no
-      load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within about ±30 kN;
+      load, spread ``load_sigma`` 15 kN, an assumption: a support's loads within about ±30 kN,
+      which also bounds how far behind its piston an estimate may be at a stop, observer or not;
       the hold level's error with its standard error from the samples at rest; the relation's
       error with its own, err² = rel² + abs²/d², rel and abs the fit's error model where it has
       one (``SupplyModel.rel_sigma`` at least 0.3 %, ``drop_sigma`` at least 2 kPa), else

@@ -182,16 +182,17 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     return k * p, inv_d0, p0
 
 
-@njit(cache=True, inline="always")
-def _lag(dist, s_move, n, load_sd):
-    """How far [m] a piston can be ahead of an estimate that integrated ``dist`` [m] of flow
-    Q = k·drive^n, its sensitivity to the load ``s_move`` [m/N] (-n·∫dx/drive): a load
-    STALL_LOAD_Z·``load_sd`` [N] beyond the estimate's, helping, scales every sample's flow by
-    (1 + ΔL/drive)^n; the move's drive is taken as one, n·dist/|s_move| (its harmonic mean
-    over the distance)."""
-    if dist <= 0.0 or s_move == 0.0:
+@njit(cache=True)
+def _lag(dist, seconds, k, n, area, load_sd):
+    """How far [m] a piston can be ahead of an estimate that integrated ``dist`` [m] in a move of
+    ``seconds`` by Q = k·drive^n over ``area``: a load STALL_LOAD_Z·``load_sd`` [N] beyond the
+    estimate's, helping, scales the flow by (1 + ΔL/drive)^n, the drive taken as the one that
+    gives the move's mean flow (area·dist/seconds; the valve's opening in the seconds makes it
+    lower, the lag larger). Evaluated where a stop is detected only: nothing per sample."""
+    if dist <= 0.0 or seconds <= 0.0 or k <= 0.0:
         return 0.0
-    return dist * (math.exp(n * math.log1p(STALL_LOAD_Z * load_sd * abs(s_move) / (n * dist))) - 1.0)
+    drive = math.exp(math.log(area * dist / (seconds * k)) / n)
+    return dist * (math.exp(n * math.log1p(STALL_LOAD_Z * load_sd / drive)) - 1.0)
 
 
 @njit(cache=True, inline="always")
@@ -605,8 +606,11 @@ def _kernel(observer):
                                 # within the estimate's own 4 sigma (or 5 % of the stroke) of the stop,
                                 # or where a load it does not know could have carried the piston ahead
                                 load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
-                                reach = max(4.0 * sig, 0.05 * stroke) + _lag(abs(x - st[X_START]), s_move,
-                                                                              n_e if c > 0.0 else n_r, load_sd)
+                                if c > 0.0:
+                                    lag = _lag(x - st[X_START], t_move, k_e, n_e, ain_e, load_sd)
+                                else:
+                                    lag = _lag(st[X_START] - x, t_move, k_r, n_r, ain_r, load_sd)
+                                reach = max(4.0 * sig, 0.05 * stroke) + lag
                                 if abs(x - target) <= reach:
                                     x = target
                                     st[FILL] = 0.0
@@ -633,7 +637,7 @@ def _kernel(observer):
                             taken = min(st[FILL], dx)
                             st[FILL] -= taken
                             dx -= taken
-                        if good:  # the move's sensitivity of x to the load, dx/dload (the observer's, the stop's reach)
+                        if observe and good:  # the move's sensitivity of x to the load, dx/dload
                             if c > 0.0:
                                 drive = ain_e * pi - aout_e * po - f_e - load
                                 s_move -= n_e * dx / drive

@@ -181,10 +181,11 @@ def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned)
     was "done" 350 mm short of it). The controller switches the valve off ``stall_time`` after
     the stall is seen (the drop gone for 50 ms past its fall: within 0.2 s of the block), says
     where, and believes the piston within 20 mm past where the block caught it (what it moves
-    at 0.185 m/s in the detector's 70-90 ms)."""
+    at 0.185 m/s in the detector's 70-90 ms). After 1 s at rest, as on a face: the estimator weighs
+    the stall's evidence by the noise it saw at rest, and without 0.2 s of it only flags a stall."""
     plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")
-    r = run_move(plant, ctl, 0.7, settle=0.3)
+    r = run_moves(plant, ctl, 0.7, settle=0.3, rest=1.0)[0]
     assert r.status == "fault" and "blocked ram" in r.fault, r.fault
     t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
     assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.2

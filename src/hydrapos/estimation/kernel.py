@@ -44,10 +44,11 @@ RUN_ON = FILL + 1  # m (signed) the chamber's expansion still carries the piston
 # how far the output x lags the integrated one [m]
 RUN_DIR, RUN_V, RUN_D, RUN_TAU, RUN_GAP = RUN_ON + 1, RUN_ON + 2, RUN_ON + 3, RUN_ON + 4, RUN_ON + 5
 STOP_LLR = RUN_GAP + 1  # the stop detector's evidence that the drop has gone (a CUSUM of log-likelihood ratios)
-STALL = STOP_LLR + 1  # 1 while the move is stalled: the drop gone far from the stop, the flow held at 0
+STALL = STOP_LLR + 1  # the drop gone far from the stop, the flow held at 0: 1 (a stall or a dip), 2 (a stall)
 X_START = STALL + 1  # m: the estimate where the move began
 HELD = X_START + 1  # m: the distance the model's flow would have moved a stalled piston (restored if it was a dip)
-N_STATE = HELD + 1
+D_LVL0 = HELD + 1  # Pa: the drop's 0.2 s means when the stall was called
+N_STATE = D_LVL0 + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
@@ -72,10 +73,9 @@ LEVEL_Z = 5.0  # the peak of noise alone through the 0.2 s means over a long mov
 # STALL_LOAD_Z of the load's spread (the observer's posterior, else ``load_sigma``: 2 x 15 kN, the
 # loads assumed on a support) would have carried the piston ahead (``_lag``); beyond that, a stall
 STALL_LOAD_Z = 2.0
-# a stall ends when the drop's 0.2 s means are back at RESUME of its level (less LEVEL_Z of their
-# noise): they fall to ~0.7 of it in the stop detector's 50-80 ms, and a dip in the drop that was
-# no stall brings them back within a few tenths of a second (its held distance then restored)
-RESUME = 0.9
+# s: a stall that ends this soon was a dip of the drop, not a stall (its held distance restored);
+# by then the 0.2 s means of a drop that did go have fallen to e^-2 of where they were
+STALL_SETTLE = 2.0 * TAU_LEVEL
 
 
 @njit(cache=True, inline="always")
@@ -584,15 +584,21 @@ def _kernel(observer):
                                     q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
                             if stall > 0.0:
                                 t_below += dt  # (the stall's duration)
-                                # the drop's 0.2 s means back at its level (less their noise's peak): the
-                                # flow goes on. A supply line's ringing after a blocked ram (5-6 Hz on
-                                # DN20) swings the drop about 0 and its 0.2 s means far less
-                                if d_lvl >= RESUME * d_level - LEVEL_Z * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL)):
-                                    if t_below <= 2.0 * TAU_LEVEL:  # a dip, not a stall: the piston moved on meanwhile
+                                # the flow goes on where the drop's 0.2 s means rise again past where they
+                                # were when the stall was called (2 sigma of their noise more), or stand at
+                                # half of that STALL_SETTLE after it: where the flow stopped they fall to 0
+                                # (e^-2 of it by then). Never below STOP_FRAC of the drop's level: a blocked
+                                # ram's water hammer swings the drop about 0, its means far less
+                                decide = stall == 1.0 and t_below >= STALL_SETTLE
+                                if d_lvl >= max(st[D_LVL0] * (0.5 if decide else 1.0), frac * d_level) + \
+                                        2.0 * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL)):
+                                    if stall == 1.0:  # a dip, not a stall: the piston moved on meanwhile
                                         x = min(max(x + c * st[HELD], 0.0), stroke)
                                         sig += sig_rel * st[HELD]
                                     stall = llr = t_below = st[HELD] = 0.0
                                 else:  # the piston stands: the model's flow is held aside
+                                    if decide:
+                                        stall = 2.0  # a stall: what was held is dropped, and stays so
                                     flag |= STALLED
                                     st[HELD] += q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
                                     q = q_last = 0.0
@@ -605,12 +611,16 @@ def _kernel(observer):
                                 target = stroke if c > 0.0 else 0.0
                                 # within the estimate's own 4 sigma (or 5 % of the stroke) of the stop,
                                 # or where a load it does not know could have carried the piston ahead
-                                load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
-                                if c > 0.0:
-                                    lag = _lag(x - st[X_START], t_move, k_e, n_e, ain_e, load_sd)
-                                else:
-                                    lag = _lag(st[X_START] - x, t_move, k_r, n_r, ain_r, load_sd)
-                                reach = max(4.0 * sig, 0.05 * stroke) + lag
+                                # (not while the valve closes on a command: that ends the drop too; nor
+                                # without the noise at rest, which the evidence is weighed by: 0.2 s of it)
+                                reach = max(4.0 * sig, 0.05 * stroke)
+                                known = n_fast * dt >= MIN_EVIDENCE
+                                if raw == c and known:
+                                    load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
+                                    if c > 0.0:
+                                        reach += _lag(x - st[X_START], t_move, k_e, n_e, ain_e, load_sd)
+                                    else:
+                                        reach += _lag(st[X_START] - x, t_move, k_r, n_r, ain_r, load_sd)
                                 if abs(x - target) <= reach:
                                     x = target
                                     st[FILL] = 0.0
@@ -621,14 +631,18 @@ def _kernel(observer):
                                     if observe and st[ACC_N] > st[OK_N]:  # the detector saw the stop first
                                         load = _take_back(st, dt, var0)
                                         t_snap = 0.0
-                                elif raw == c:  # far from the stop: a stall (a blocked ram), or a false
-                                    # alarm: the estimate holds until the drop is back; say so
+                                elif raw != c:  # the valve closing on a command ends the drop, not the flow
+                                    t_below = 0.0
+                                elif not known:  # no scatter at rest to weigh the evidence by: flagged,
+                                    flag |= STALLED  # the estimate runs on
+                                    t_below = 0.0
+                                else:  # far from the stop: a stall (a blocked ram), or a dip in the drop: the
+                                    # estimate holds until the drop is back; say so
                                     flag |= STALLED
                                     stall = 1.0
                                     llr = t_below = st[HELD] = 0.0
+                                    st[D_LVL0] = d_lvl
                                     q = q_last = 0.0
-                                else:  # the valve closing on a command ends the drop, not the flow: it runs on
-                                    t_below = 0.0
                     else:
                         q = q_last  # hold the last good flow through a dropout
                     if q > 0.0:

@@ -501,7 +501,8 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         if len(stalls):  # a blocked ram (or an estimate behind its piston further than a load explains)
             click.echo(f"  {'  ' if len(logs) > 1 else ''}the flow stopped far from any stop (stalled: {len(stalls)} "
                        f"samples flagged from {stalls.iloc[0]:.2f} to {stalls.iloc[-1]:.2f} s): the estimate held "
-                       f"there, not taken to the stop; a blocked ram, or a load far beyond the calibration's")
+                       f"there (after 0.2 s or more at rest; else it ran on), not taken to the stop: a blocked ram, "
+                       f"or a load far beyond the calibration's")
         if "x_sensor_mm" in df:
             err = np.abs(df["x_est_mm"] - df["x_sensor_mm"])
             click.echo(f"  {'  ' if len(logs) > 1 else ''}against the displacement sensor: max {np.nanmax(err):.1f} mm, "

@@ -172,9 +172,9 @@ class Controller:
 STOP_MARGIN = 0.25
 
 
-#: how long the flow must stay stopped far from any stop before the pressure-based controller takes it
-#: for a blocked ram and switches the valve off: past the 50-80 ms the estimator needs to call it a
-#: stall, and past the few tenths of a second a dip that was none takes to end (estimation/kernel.py, RESUME)
+#: s: how long the flow must stay stopped far from any stop before the pressure-based controller takes
+#: it for a blocked ram and switches the valve off: past the 0.4 s in which the estimator tells a dip
+#: of the supply drop from a stall (``estimation.kernel.STALL_SETTLE``)
 STALL_TIME = 0.5
 
 REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from

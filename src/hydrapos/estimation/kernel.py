@@ -339,7 +339,7 @@ def _kernel(observer):
             s_move, d_level, d_lvl, t_unsteady = st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY]
             pw_inv, pw_p = st[POW_INV], st[POW_P]
             run_dir, run_v, run_d, run_tau, run_gap = st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP]
-            llr, stall = st[STOP_LLR], st[STALL]
+            llr = st[STOP_LLR]
             inv_var = 1.0 / max(hold_var, 1.0)  # the samples' scatter at rest before the move (1 Pa² at least)
             for i in range(m):
                 t = time[i]
@@ -354,7 +354,7 @@ def _kernel(observer):
                     cmd_raw = raw
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
-                    run_dir = c if raw == 0.0 and at_stop == 0.0 and stall == 0.0 else 0.0  # a valve-off: the run-on begins
+                    run_dir = c if raw == 0.0 and at_stop == 0.0 and st[STALL] == 0.0 else 0.0  # a valve-off: the run-on begins
                     run_d = run_gap = 0.0
                 c_new = c
                 if raw != c:
@@ -424,7 +424,7 @@ def _kernel(observer):
                         # does: the move's first flow fills the compression (FILL) before x moves,
                         # and the expansion comes over RUN_ON_TAU after the valve-off, not at once
                         p_h = p_hold if have_hold > 0.0 else 0.0
-                        if c != 0.0 and at_stop == 0.0 and stall == 0.0:  # (a stalled piston runs on no further)
+                        if c != 0.0 and at_stop == 0.0 and st[STALL] == 0.0:  # (a stalled piston runs on no further)
                             filled = _compression(c, x, stroke, p_h, load, air, modulus, share_e, share_r, ain_e) - st[FILL]
                             st[RUN_ON] = c * release * max(filled, 0.0)
                         if c_new != 0.0:
@@ -446,7 +446,7 @@ def _kernel(observer):
                     d_peak = 0.0
                     t_below = 0.0
                     llr = 0.0
-                    stall = 0.0
+                    st[STALL] = 0.0
                     if c != 0.0:
                         inv_var = 1.0 / max(hold_var, 1.0)
                         st[X_START] = x
@@ -582,6 +582,7 @@ def _kernel(observer):
                                     q, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, pi, po, pw_inv, pw_p)
                                 else:
                                     q, pw_inv, pw_p = _flow(k_r, f_r - load, n_r, ain_r, aout_r, pi, po, pw_inv, pw_p)
+                            stall = st[STALL]
                             if stall > 0.0:
                                 t_below += dt  # (the stall's duration)
                                 # the flow goes on where the drop's 0.2 s means rise again past where they
@@ -595,10 +596,10 @@ def _kernel(observer):
                                     if stall == 1.0:  # a dip, not a stall: the piston moved on meanwhile
                                         x = min(max(x + c * st[HELD], 0.0), stroke)
                                         sig += sig_rel * st[HELD]
-                                    stall = llr = t_below = st[HELD] = 0.0
+                                    stall = st[STALL] = llr = t_below = st[HELD] = 0.0
                                 else:  # the piston stands: the model's flow is held aside
                                     if decide:
-                                        stall = 2.0  # a stall: what was held is dropped, and stays so
+                                        st[STALL] = 2.0  # a stall: what was held is dropped, and stays so
                                     flag |= STALLED
                                     st[HELD] += q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
                                     q = q_last = 0.0
@@ -617,10 +618,9 @@ def _kernel(observer):
                                 known = n_fast * dt >= MIN_EVIDENCE
                                 if raw == c and known:
                                     load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
-                                    if c > 0.0:
-                                        reach += _lag(x - st[X_START], t_move, k_e, n_e, ain_e, load_sd)
-                                    else:
-                                        reach += _lag(st[X_START] - x, t_move, k_r, n_r, ain_r, load_sd)
+                                    ext = c > 0.0
+                                    reach += _lag(c * (x - st[X_START]), t_move, k_e if ext else k_r, n_e if ext else n_r,
+                                                  ain_e if ext else ain_r, load_sd)
                                 if abs(x - target) <= reach:
                                     x = target
                                     st[FILL] = 0.0
@@ -639,7 +639,7 @@ def _kernel(observer):
                                 else:  # far from the stop: a stall (a blocked ram), or a dip in the drop: the
                                     # estimate holds until the drop is back; say so
                                     flag |= STALLED
-                                    stall = 1.0
+                                    st[STALL] = 1.0
                                     llr = t_below = st[HELD] = 0.0
                                     st[D_LVL0] = d_lvl
                                     q = q_last = 0.0
@@ -700,7 +700,7 @@ def _kernel(observer):
             st[S_MOVE], st[D_LEVEL], st[D_LVL], st[T_UNSTEADY] = s_move, d_level, d_lvl, t_unsteady
             st[POW_INV], st[POW_P] = pw_inv, pw_p
             st[RUN_DIR], st[RUN_V], st[RUN_D], st[RUN_TAU], st[RUN_GAP] = run_dir, run_v, run_d, run_tau, run_gap
-            st[STOP_LLR], st[STALL] = llr, stall
+            st[STOP_LLR] = llr
         return -1
 
     return run

@@ -672,7 +672,7 @@ def _known_strategies(ctx, param, value):
               help="Instead of the grid: full and partial moves to both stops at six pressures under 0 and 20 kN: "
                    "whether each strategy gets there and how long it holds the valve on against the stop "
                    "(time-based at margins of 25 and 150 %; to_stop.csv, to_stop.json, to_stop.png; DN20 about "
-                   "a minute on 2 cores, both presets about 6).")
+                   "a minute on 2 cores, both presets about 5).")
 @click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
                    "supply's level there), in the grid, with --sequence and with --to-stop (default 1).")

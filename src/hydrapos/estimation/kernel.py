@@ -182,6 +182,13 @@ def _flow(k, force, n, a_in, a_out, p_in, p_out, inv_d0, p0):
     return k * p, inv_d0, p0
 
 
+@njit(cache=True, inline="always")
+def _level_sigma(scatter, dt):
+    """The noise [Pa] of the drop's 0.2 s means (TAU_LEVEL) for samples of variance ``scatter``
+    [Pa²] ``dt`` apart: σ² = scatter·dt/(2·TAU_LEVEL), an exponential mean's variance factor."""
+    return math.sqrt(scatter * dt / (2.0 * TAU_LEVEL))
+
+
 @njit(cache=True)
 def _lag(dist, seconds, k, n, area, load_sd):
     """How far [m] a piston can be ahead of an estimate that integrated ``dist`` [m] in a move of
@@ -592,7 +599,7 @@ def _kernel(observer):
                                 # ram's water hammer swings the drop about 0, its means far less
                                 decide = stall == 1.0 and t_below >= STALL_SETTLE
                                 if d_lvl >= max(st[D_LVL0] * (0.5 if decide else 1.0), frac * d_level) + \
-                                        2.0 * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL)):
+                                        2.0 * _level_sigma(hold_var, dt):
                                     if stall == 1.0:  # a dip, not a stall: the piston moved on meanwhile
                                         x = min(max(x + c * st[HELD], 0.0), stroke)
                                         sig += sig_rel * st[HELD]
@@ -606,9 +613,9 @@ def _kernel(observer):
                             else:
                                 t_below = t_below + dt if below else 0.0
                             # armed by a level the noise alone would not give the 0.2 s means'
-                            # peak (LEVEL_Z of their sigma, sigma^2 = the scatter * dt / (2 TAU_LEVEL))
+                            # peak (LEVEL_Z of their sigma, ``_level_sigma``)
                             if stall == 0.0 and t_below >= stop_hold and llr >= evidence and d_level > max(
-                                    min_drop, LEVEL_Z * math.sqrt(hold_var * dt / (2.0 * TAU_LEVEL))):
+                                    min_drop, LEVEL_Z * _level_sigma(hold_var, dt)):
                                 target = stroke if c > 0.0 else 0.0
                                 # within the estimate's own 4 sigma (or 5 % of the stroke) of the stop,
                                 # or where a load it does not know could have carried the piston ahead

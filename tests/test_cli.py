@@ -134,6 +134,11 @@ ERRORS = [
     (["steady", "--direction", "sideways", "--p-in", "10"], "sideways"),
     (["steady", "--params", "/nonexistent/c.toml", "--p-in", "10"], "/nonexistent/c.toml: cannot read"),
     (["frobnicate"], "No such command"),
+    # an output's folder is checked before the work, not after it
+    (["calibrate", "points", "points.csv", "-o", "/nonexistent/cal.toml"],
+     "/nonexistent/cal.toml: its folder /nonexistent does not exist"),
+    (["estimate", "log.parquet", "--calibration", "cal.toml", "-o", "e.parquet", "--plot", "/nonexistent/e.png"],
+     "--plot': /nonexistent/e.png: its folder /nonexistent does not exist"),
 ]
 
 
@@ -142,6 +147,24 @@ def test_errors_are_one_line_and_non_zero(capsys, args, text):
     code, out, err = run(capsys, *args)
     assert code != 0
     assert err.count("\n") == 1 and err.startswith("hydrapos: error: ") and text in err, err
+
+
+def test_an_output_folder_that_cannot_be_made_and_a_failed_write(capsys, tmp_path, monkeypatch):
+    """A folder under a file cannot be made: said before any work. A write that fails after all
+    (no permission, a full disk: here a read made to fail) is one line naming the file."""
+    blocker = tmp_path / "report.html"
+    blocker.write_text("")
+    code, _, err = run(capsys, "experiment", "paper-fig6", "--out", str(blocker / "fig6"))
+    assert code == 2 and err.count("\n") == 1
+    assert f"{blocker / 'fig6'}: cannot be made here ({blocker} is not a folder)" in err, err
+    assert not (blocker.parent / "fig6").exists()
+
+    def denied(self, *a, **kw):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr("pathlib.Path.read_text", denied)
+    code, _, err = run(capsys, "params", "show", "paper-dn20")
+    assert code == 1 and err == f"hydrapos: error: {preset_path('paper-dn20')}: Permission denied\n", err
 
 
 def test_bad_parameter_file_from_a_real_process(tmp_path):

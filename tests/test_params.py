@@ -117,6 +117,10 @@ def test_unreadable_and_invalid_files(tmp_path):
     bad.write_text("[cylinder\nbore_mm = 1")
     with pytest.raises(ParameterError, match="not valid TOML"):
         load_circuit(bad)
+    binary = tmp_path / "log.parquet"  # a wrong file given as parameters: not text at all
+    binary.write_bytes(b"PAR1\xff\xfe\x00")
+    with pytest.raises(ParameterError, match=r"log.parquet: not valid TOML: not UTF-8 text \(byte 4"):
+        load_circuit(binary)
 
 
 def test_unknown_preset():

@@ -7,6 +7,7 @@ non-zero without a traceback.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -53,6 +54,24 @@ def parse_sweep(text: str) -> np.ndarray:
     if count < 1 or not 0 < start <= stop:
         raise click.BadParameter(f"{text!r} needs 0 < START <= STOP and COUNT >= 1", param_hint="--sweep")
     return to_si(np.linspace(start, stop, count), "mpa")
+
+
+def _new_file(ctx, param, value):
+    """An output file whose folder must exist: checked before any work, not after it."""
+    if value is not None and not value.parent.is_dir():
+        raise click.BadParameter(f"{value}: its folder {value.parent} does not exist", param=param)
+    return value
+
+
+def _new_folder(ctx, param, value):
+    """An output folder that exists or can be made (its nearest existing parent a folder one may
+    write in): checked before any work, so that a long run does not fail at its end."""
+    if value is not None:
+        base = next(p for p in (value, *value.parents) if p.exists())
+        if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+            why = "is not a folder" if not base.is_dir() else "may not be written"
+            raise click.BadParameter(f"{value}: cannot be made here ({base} {why})", param=param)
+    return value
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -153,7 +172,8 @@ def steady_point(circuit: Circuit, how: str, p_in: float, p_out: float, f_ext: f
 @cli.command()
 @click.option("--full", is_flag=True, help="The full control grid (DN10 and DN20, valves 30-150 ms, loads 0-30 kN, "
               "two seeds: 5.5 minutes for the load observer's strategy on 2 cores) instead of the quick one.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("hydrapos-report"),
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder,
+              default=Path("hydrapos-report"),
               show_default=True, help="Folder for the report (index.html), its data and figures.")
 def demo(full, out_dir):
     """The main job: the paper's pipeline end to end on the built-in presets. Simulate the
@@ -169,9 +189,10 @@ def demo(full, out_dir):
 
 @cli.command()
 @click.argument("scenario", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file, required=True,
               help="Log to write: .parquet (metadata inside) or .csv (metadata in a .json beside it).")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Also draw the run into this PNG.")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
+              help="Also draw the run into this PNG.")
 @click.option("--no-truth", is_flag=True, help="Write only the sensor channels, not the true_* columns.")
 def simulate(scenario, output, plot, no_truth):
     """Simulate one SCENARIO file (TOML) into a 2 kHz log (shared/DATA.md section 1)."""
@@ -193,7 +214,8 @@ def simulate(scenario, output, plot, no_truth):
 
 @cli.command()
 @click.argument("name", required=False)
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), help="Folder for data and figures.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder,
+              help="Folder for data and figures.")
 @click.option("--list", "list_only", is_flag=True, help="List the experiments.")
 def experiment(name, out_dir, list_only):
     """Run one of the paper's studies (NAME) into a folder: Parquet data and PNG figures; or
@@ -221,9 +243,10 @@ def calibrate():
 
 @calibrate.command("points")
 @click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
+              help="Write the calibration (TOML).")
 @circuit_options
-@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder,
               help="Write the table (CSV) and a figure into this folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object per input row instead of the table.")
 def calibrate_points_cmd(file, output, preset, params_file, report_dir, as_json):
@@ -260,7 +283,8 @@ def calibrate_drops(file, as_json):
 
 @calibrate.command("logs")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="Write the calibration (TOML).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
+              help="Write the calibration (TOML).")
 @click.option("--pipe", required=True, help="The pipe layout the logs were taken on (e.g. DN20).")
 @click.option("--self", "self_cal", is_flag=True,
               help="Self-calibrate from full strokes (stop to stop) and the closures between stops, without a "
@@ -273,7 +297,7 @@ def calibrate_drops(file, as_json):
               help="With --self, on a face's logs (a cylinder column): also each cylinder's own k from its own "
                    "full strokes (F the face's) and, unless --delays-from, its valve's delays from its own "
                    "opening dips, for valves that age apart; the estimator takes them by name.")
-@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder,
               help="With --per-cylinder: write each cylinder's k against the face's as CSV and a figure here.")
 @circuit_options
 @click.option("--json", "as_json", is_flag=True, help="Print the per-point table as JSON (without --self); with "
@@ -374,7 +398,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
 @click.argument("logs", nargs=-1, required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--calibration", "cal_file", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="The calibration whose flow models the estimator uses (TOML).")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file, required=True,
               help="Write the calibration with the identified delays (may be the same file).")
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
 @click.option("--load-kn", "loads_kn", type=float, multiple=True,
@@ -420,16 +444,17 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
 @click.argument("log", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--calibration", "cal_file", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="Calibration file (TOML) from `hydrapos calibrate`.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file, required=True,
               help="Estimate to write: .parquet or .csv.")
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
 @circuit_options
 @click.option("--cylinder", help="Only this cylinder, when the log holds several (default: every one).")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), help="Draw estimate against sensor (PNG); "
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
+              help="Draw estimate against sensor (PNG); "
               "for several cylinders, every cylinder's estimated stroke over time.")
 @click.option("--observe-load", is_flag=True, help="Estimate an unknown load as the moves go (needs the calibration's "
               "supply relation, from `calibrate logs`).")
-@click.option("--learn", "learn_file", type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--learn", "learn_file", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
               help="Learn each cylinder's k from its full strokes as the log goes, estimate with it from each stroke "
               "on, and write the calibration with the learnt k per cylinder (TOML) here; a log of one cylinder (no "
               "`cylinder` column): its k against the calibration's full strokes' reference, as the pipe layout's.")
@@ -676,7 +701,7 @@ def _known_strategies(ctx, param, value):
 @click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
                    "supply's level there), in the grid, with --sequence and with --to-stop (default 1).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder, required=True,
               help="Folder for runs.csv, summary.json, bands.json and the figures (with --sequence or --to-stop, "
                    "their files).")
 @click.option("--strategy", "strategies", multiple=True, metavar="NAME", callback=_known_strategies,
@@ -750,6 +775,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except HydraposError as e:
         click.echo(f"hydrapos: error: {e}", err=True)
+        return 1
+    except OSError as e:  # a file that could not be read or written after all (no permission, disk full)
+        click.echo(f"hydrapos: error: {e.filename + ': ' if e.filename else ''}{e.strerror or e}", err=True)
         return 1
     return 0
 

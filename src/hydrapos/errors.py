@@ -23,5 +23,7 @@ def read_toml(path, error: type[HydraposError], what: str) -> dict:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise error(f"{path}: cannot read {what} ({e.strerror})") from None
+    except UnicodeDecodeError as e:  # (a binary file, or text in another encoding: TOML is UTF-8)
+        raise error(f"{path}: not valid TOML: not UTF-8 text (byte {e.start}: {e.reason})") from None
     except tomllib.TOMLDecodeError as e:
         raise error(f"{path}: not valid TOML: {e}") from None

@@ -1,6 +1,8 @@
 """Closed-loop position control: each strategy reaches its target on fixed conditions, and
 every fault ends with the valve off within one control period."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -191,6 +193,31 @@ def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned)
     assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.2
     assert 0.0 <= ctl.believed_position()[0] - 0.35 < 0.02
     assert r.final < 0.36
+
+
+def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn20):
+    """The obstacle at 350 mm on the way to 700 mm (DN20, 20 MPa) under sensor feedback: its
+    sensor's 50 ms mean gains its last 2 mm between 11 ms before the block (2 mm at 0.185 m/s)
+    and 50 ms after it (the mean lags the piston by 25 ms, 5 mm), and the valve goes off
+    ``stall_time`` after that; the fault says where the sensor has it (where the piston stands, pushed back
+    from the obstacle by its force). And the slowest start of the
+    full grid's circuits (DN10 at 5 MPa, a 150 ms valve, 0 -> 100 mm: its first 2 mm take about
+    0.35 s) is not taken for one: it is done within 5 mm, with no fault."""
+    from hydrapos.calibration.valve import with_valve_response
+
+    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
+    ctl = SensorFeedback(0.9, run_on_time=0.124)
+    r = run_moves(plant, ctl, 0.7, settle=0.3, rest=1.0)[0]
+    assert r.status == "fault" and "blocked ram" in r.fault, r.fault
+    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
+    assert ctl.stall_time - 0.012 <= t_off - plant.blocked_at < ctl.stall_time + 0.051
+    said = float(re.search(r"stands at (\d+) mm", r.fault).group(1)) * 1e-3
+    assert said == pytest.approx(r.final, abs=2e-3) and r.final < 0.36
+    slow = with_valve_response(dn10, 0.150)
+    plant = Plant(slow, supply_pressure=5e6, seed=1)
+    plant.run([Step(0, 0.5)])
+    r = run_move(plant, SensorFeedback(0.9, run_on_time=0.1), 0.1)
+    assert r.status == "done" and abs(r.error) < 5e-3, (r.status, r.fault, r.error)
 
 
 def test_compare_writes_the_documented_summary(dn20, tmp_path):

@@ -24,7 +24,9 @@ and every cut-off aims at the target); a target at a stop is a move to it (press
 until the estimator detects the stop, as a face drives its cylinders home; time-based: on for
 its time and a margin more; sensor feedback: on until its sensor reads the stop). The
 pressure-based controller also de-energises a move whose flow has stopped far from any stop for
-``stall_time`` (a blocked ram: the estimator holds its estimate there) and reports where.
+``stall_time`` (a blocked ram: the estimator holds its estimate there) and reports where; sensor
+feedback one whose sensor shows the piston standing short of its target for as long. Time-based
+control has nothing to judge a stall by: its on-time alone bounds such a move.
 """
 
 from __future__ import annotations
@@ -174,8 +176,16 @@ STOP_MARGIN = 0.25
 
 #: s: how long the flow must stay stopped far from any stop before the pressure-based controller takes
 #: it for a blocked ram and switches the valve off: past the 0.4 s in which the estimator tells a dip
-#: of the supply drop from a stall (``estimation.kernel.STALL_SETTLE``)
+#: of the supply drop from a stall (``estimation.kernel.STALL_SETTLE``); sensor feedback's the same
 STALL_TIME = 0.5
+
+#: sensor feedback's stall: the piston (its sensor's 50 ms mean) has gone less than STALL_DISTANCE [m]
+#: the move's way in ``stall_time``, counted from START_ALLOWANCE [s] after the command at the
+#: earliest: the valve's response and the chamber's filling (the slowest start of the full grid's
+#: circuits, DN10 at 5 MPa with a 150 ms valve, first moves 2 mm 0.35 s after the command). The
+#: mean's noise is 0.05 mm (the laser's 0.5 mm over 100 samples), so noise cannot fake the progress
+STALL_DISTANCE = 2e-3
+START_ALLOWANCE = 0.5
 
 REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from
 
@@ -354,13 +364,20 @@ class SensorFeedback(_CutOff):
     gives): position and speed from a 50 ms least-squares line through the sensor (over 10 ms
     the laser's noise makes the speed 20 % noisy, and the first noisy prediction past the
     target stops the valve early). A target at a stop: on until the sensor reads the piston
-    within ``tolerance`` of it."""
+    within ``tolerance`` of it.
+
+    A piston that stands short of its target (its sensor's 50 ms mean less than
+    :data:`STALL_DISTANCE` further the move's way) for ``stall_time`` [s], from
+    :data:`START_ALLOWANCE` after the command on, is a blocked ram: the valve goes off and the
+    move is a fault that says where."""
 
     channels = ("x",)
 
-    def __init__(self, stroke: float, run_on_time: float, window: int = 100, **kw):
+    def __init__(self, stroke: float, run_on_time: float, window: int = 100, stall_time: float = STALL_TIME, **kw):
         super().__init__(stroke, run_on_time, **kw)
-        self.window = window
+        if not stall_time > 0.0:
+            raise ValueError(f"stall_time {stall_time:g} s: must be positive")
+        self.window, self.stall_time = window, stall_time
         self._last_x = np.full(self.n, np.nan)  # the latest reading
         self._begin()
 
@@ -368,6 +385,25 @@ class SensorFeedback(_CutOff):
         self._t = np.full(self.window, np.nan)
         self._x = np.full((self.window, self.n), np.nan)
         self._k = 0
+        # the position the move last progressed from (the sensor's mean) and when
+        self._anchor = getattr(self, "x0", np.full(self.n, np.nan)).copy()
+        self._anchor_t = np.full(self.n, getattr(self, "t0", 0.0))
+
+    def _trouble(self, time):
+        if self._k == 0:
+            return None
+        at = self._x[:min(self._k, self.window)].mean(axis=0)
+        ahead = (at - self._anchor) * self.direction >= STALL_DISTANCE
+        self._anchor = np.where(ahead, at, self._anchor)
+        self._anchor_t = np.where(ahead, time, self._anchor_t)
+        stuck = (time - np.maximum(self._anchor_t, self.t0 + START_ALLOWANCE) >= self.stall_time) & (self.direction != 0)
+        if not stuck.any():
+            return None
+        words = np.full(self.n, "", dtype=object)
+        for i in np.flatnonzero(stuck):
+            words[i] = (f"the piston stands at {at[i] * 1e3:.0f} mm (sensor), {abs(self.target[i] - at[i]) * 1e3:.0f} mm "
+                        f"short of the target, for {self.stall_time:g} s with the valve on: a blocked ram")
+        return words
 
     def believed_position(self) -> np.ndarray:
         return self._last_x.copy()  # the sensor's

@@ -106,6 +106,14 @@ def test_bad_scenario_from_a_real_process(tmp_path):
     assert proc.stderr.count("\n") == 1 and "step[2].action" in proc.stderr
 
 
+def test_a_run_too_long_for_memory_is_one_line(capsys, tmp_path):
+    """1e9 s at 2 kHz: 2e12 samples of 29 channels, 4.6e14 bytes (422 TiB) numpy refuses at once."""
+    code, out, err = run(capsys, "simulate", write(tmp_path, GOOD.replace("duration_s = 0.5", "duration_s = 1e9")),
+                         "-o", tmp_path / "r.parquet")
+    assert code == 1 and out == "" and err.count("\n") == 1
+    assert err.startswith("hydrapos: error: not enough memory for this run: Unable to allocate 422. TiB"), err
+
+
 def test_simulate_refuses_an_unknown_log_format(capsys, tmp_path):
     code, _, err = run(capsys, "simulate", write(tmp_path, GOOD), "-o", tmp_path / "run.xlsx")
     assert code != 0 and "must end in .parquet or .csv" in err

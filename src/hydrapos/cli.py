@@ -776,6 +776,9 @@ def main(argv: list[str] | None = None) -> int:
     except HydraposError as e:
         click.echo(f"hydrapos: error: {e}", err=True)
         return 1
+    except MemoryError as e:  # (a scenario of 1e9 s, say: numpy says how much it asked for)
+        click.echo(f"hydrapos: error: not enough memory for this run{': ' + str(e) if str(e) else ''}", err=True)
+        return 1
     except OSError as e:  # a file that could not be read or written after all (no permission, disk full)
         click.echo(f"hydrapos: error: {e.filename + ': ' if e.filename else ''}{e.strerror or e}", err=True)
         return 1

@@ -159,8 +159,8 @@ def test_an_output_folder_that_cannot_be_made_and_a_failed_write(capsys, tmp_pat
     assert f"{blocker / 'fig6'}: cannot be made here ({blocker} is not a folder)" in err, err
     assert not (blocker.parent / "fig6").exists()
 
-    def denied(self, *a, **kw):
-        raise PermissionError(13, "Permission denied", str(self))
+    def denied(self, *a, **kw):  # as open() raises it: the path as given (a Path here), not a str
+        raise PermissionError(13, "Permission denied", self)
 
     monkeypatch.setattr("pathlib.Path.read_text", denied)
     code, _, err = run(capsys, "params", "show", "paper-dn20")

@@ -780,7 +780,7 @@ def main(argv: list[str] | None = None) -> int:
         click.echo(f"hydrapos: error: not enough memory for this run{': ' + str(e) if str(e) else ''}", err=True)
         return 1
     except OSError as e:  # a file that could not be read or written after all (no permission, disk full)
-        click.echo(f"hydrapos: error: {e.filename + ': ' if e.filename else ''}{e.strerror or e}", err=True)
+        click.echo(f"hydrapos: error: {f'{e.filename}: ' if e.filename else ''}{e.strerror or e}", err=True)
         return 1
     return 0
 

@@ -385,9 +385,10 @@ class SensorFeedback(_CutOff):
         self._t = np.full(self.window, np.nan)
         self._x = np.full((self.window, self.n), np.nan)
         self._k = 0
-        # the position the move last progressed from (the sensor's mean) and when
-        self._anchor = getattr(self, "x0", np.full(self.n, np.nan)).copy()
-        self._anchor_t = np.full(self.n, getattr(self, "t0", 0.0))
+
+    def start(self, target, x0=None, t0=0.0):
+        super().start(target, x0, t0)
+        self._anchor, self._anchor_t = self.x0.copy(), np.full(self.n, t0)  # where the move last gained ground, when
 
     def _trouble(self, time):
         if self._k == 0:
@@ -396,7 +397,7 @@ class SensorFeedback(_CutOff):
         ahead = (at - self._anchor) * self.direction >= STALL_DISTANCE
         self._anchor = np.where(ahead, at, self._anchor)
         self._anchor_t = np.where(ahead, time, self._anchor_t)
-        stuck = (time - np.maximum(self._anchor_t, self.t0 + START_ALLOWANCE) >= self.stall_time) & (self.direction != 0)
+        stuck = time - np.maximum(self._anchor_t, self.t0 + START_ALLOWANCE) >= self.stall_time
         if not stuck.any():
             return None
         words = np.full(self.n, "", dtype=object)

@@ -199,10 +199,11 @@ def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn
     """The obstacle at 350 mm on the way to 700 mm (DN20, 20 MPa) under sensor feedback: its
     sensor's 50 ms mean gains its last 2 mm between 11 ms before the block (2 mm at 0.185 m/s)
     and 50 ms after it (the mean lags the piston by 25 ms, 5 mm), and the valve goes off
-    ``stall_time`` after that; the fault says where the sensor has it (where the piston stands, pushed back
-    from the obstacle by its force). And the slowest start of the
-    full grid's circuits (DN10 at 5 MPa, a 150 ms valve, 0 -> 100 mm: its first 2 mm take about
-    0.35 s) is not taken for one: it is done within 5 mm, with no fault."""
+    ``stall_time`` after that; the fault says where the sensor has it (where the piston stands,
+    pushed back from the obstacle by its force). And a slow start of the full grid's slowest
+    circuit (DN10 at 5 MPa, a 150 ms valve, 0 -> 100 mm; traced: its first 2 mm 0.26 s after
+    the command from 0 under 30 kN, 0.35 s from mid-stroke without a load) is not taken for a
+    stall: it is done within 5 mm, with no fault."""
     from hydrapos.calibration.valve import with_valve_response
 
     plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)

@@ -97,6 +97,8 @@ BAD = [
     ("[pump]", "[pumps]\nx = 1\n[pump]", "unknown key 'pumps'", "circuit"),
     ("port_cd = 0.8", "port_cd = 1.2", "cylinder.port_cd", "must be <= 1"),
     ('"load.mass_kg"', '"load.mas_kg"', "provenance entry 'load.mas_kg'", "names no parameter"),
+    # 4 × 31.5 MPa on π/4·(0.18 m)² = 3206 kN: a push beyond it bursts what is rated for 31.5 MPa
+    ("external_force_kn = 0.0", "external_force_kn = 3300.0", "load.external_force_kn", "beyond the 3206 kN"),
 ]
 
 
@@ -135,6 +137,16 @@ def test_dataclasses_check_bounds_when_built_in_code():
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.name = "x"
     assert isinstance(c, Circuit)
+
+
+def test_the_load_limit_is_four_times_the_relief_pressure_on_the_meeting_area():
+    c = load_preset("paper-dn20")  # relief 31.5 MPa, bore 180 mm, rod 120 mm
+    push = 4 * 31.5e6 * 3.14159265 / 4 * 0.18**2  # 3.2063e6 N on the rod-less area
+    pull = 4 * 31.5e6 * 3.14159265 / 4 * (0.18**2 - 0.12**2)  # 1.7813e6 N on the annulus
+    assert c.load_problem(0.999 * push) is None and c.load_problem(-0.999 * pull) is None
+    assert "rod-less side" in c.load_problem(1.001 * push) and "rod side" in c.load_problem(-1.001 * pull)
+    with pytest.raises(ParameterError, match="load.external_force: .* beyond the 3206 kN"):
+        dataclasses.replace(c, load=dataclasses.replace(c.load, external_force=1.001 * push))
 
 
 def test_every_field_declares_unit_bounds_and_source():

@@ -87,6 +87,11 @@ BAD = [
     (GOOD.replace('action = "hold"', 'action = "hold"\nuntil = "stop"'), "a hold step has no stop"),
     (GOOD + "[sensors]\ndisplacement = \"radar\"\n", "sensors.displacement: unknown sensor 'radar'"),
     (GOOD.replace("seed = 4", "x0_mm = 1000"), "x0_mm: 1000 mm is beyond the stroke"),
+    # 4 × 31.5 MPa × π/4·(0.18 m)² = 3206 kN pushing; × π/4·(0.18² − 0.12²) m² = 1781 kN pulling
+    (GOOD.replace("seed = 4", "load_kn = 1e9"), "load_kn: 1e+09 kN is beyond the 3206 kN"),
+    (GOOD.replace("load_kn = 5.0", "load_kn = -1800"), "step[2].load_kn: -1800 kN is beyond the 1781 kN"),
+    (GOOD.replace("load_kn = 5.0", "load_kn = nan"), "step[2].load_kn: expected a finite number, got nan"),
+    (GOOD.replace("duration_s = 0.5", "duration_s = inf"), "step[2].duration_s: expected a finite number"),
 ]
 
 

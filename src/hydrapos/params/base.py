@@ -159,9 +159,12 @@ class Params:
         extra = {k: table[k] for k in cls._extra_keys() if k in table}
         try:
             return cls(**kwargs, **cls._extra_values(extra, where))
-        except BoundError as e:
-            f = next(x for x in dataclasses.fields(cls) if x.name == e.field)
-            raise ParameterError(f"{where}.{toml_key(f)}: {e.detail}") from None
+        except BoundError as e:  # a field of this table, or "group.field" of a sub-table's
+            keys, owner = [], cls
+            for name in e.field.split("."):
+                keys.append(toml_key(next(x for x in dataclasses.fields(owner) if x.name == name)))
+                owner = typing.get_type_hints(owner).get(name)
+            raise ParameterError(f"{where}.{'.'.join(keys)}: {e.detail}") from None
 
     @classmethod
     def _extra_keys(cls) -> tuple[str, ...]:

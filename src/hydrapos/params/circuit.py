@@ -16,6 +16,11 @@ from hydrapos.params.base import BoundError, Params, quantity
 from hydrapos.physics.orifice import k_from_geometry, k_from_rated
 from hydrapos.units import to_si
 
+#: A component rated for a pressure bursts at this many times it: the 4:1 burst factor the
+#: hydraulic hose standards (EN 853/856, ISO 1436) set. Assumed: every component of a circuit
+#: is rated for its relief pressure.
+BURST_FACTOR = 4.0
+
 
 @dataclass(frozen=True)
 class Fluid(Params):
@@ -226,6 +231,27 @@ class Circuit(Params):
     name: str = ""
     description: str = ""
     provenance: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
+
+    def _check(self) -> None:
+        problem = self.load_problem(self.load.external_force)
+        if problem:
+            raise BoundError("load.external_force", problem)
+
+    def load_problem(self, force: float) -> str | None:
+        """Why the models cannot take an external ``force`` [N] (+ pushes the rod in), or None.
+
+        Holding F takes F / A in the chamber that meets it (the rod-less one for a push, the
+        rod one for a pull). Beyond ``BURST_FACTOR`` × the relief pressure components burst,
+        which nothing here models; the implicit solver then fails without saying why.
+        """
+        push = force >= 0.0
+        area = self.cylinder.area_rodless if push else self.cylinder.area_rod
+        limit = BURST_FACTOR * self.pump.relief_pressure * area
+        if abs(force) <= limit:
+            return None
+        return (f"{force / 1e3:g} kN is beyond the {limit / 1e3:.0f} kN that {BURST_FACTOR:g} × the relief "
+                f"pressure ({BURST_FACTOR * self.pump.relief_pressure / 1e6:g} MPa, where components rated "
+                f"for it burst) holds on the {'rod-less' if push else 'rod'} side")
 
     @property
     def pipe_label(self) -> str:

@@ -31,6 +31,7 @@ Every error names the file and the field, in one line.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,11 +78,21 @@ _SOLVER = {"substeps", "inertance"}
 def _number(where: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where}: expected a finite number, got {value!r}")
     if positive and not value > 0:
         raise ScenarioError(f"{where}: must be > 0, got {value!r}")
     if nonneg and not value >= 0:
         raise ScenarioError(f"{where}: must be >= 0, got {value!r}")
     return float(value)
+
+
+def _load(where: str, value: Any, circuit: Circuit) -> float:
+    force = to_si(_number(where, value), "kn")
+    problem = circuit.load_problem(force)
+    if problem:
+        raise ScenarioError(f"{where}: {problem}")
+    return force
 
 
 def _unknown(where: str, table: dict, known: set[str]) -> None:
@@ -116,7 +127,7 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
         supply = to_si(_number(f"{w}: supply_pressure_mpa", raw["supply_pressure_mpa"], positive=True), "mpa")
     load = None
     if "load_kn" in raw:
-        load = to_si(_number(f"{w}: load_kn", raw["load_kn"]), "kn")
+        load = _load(f"{w}: load_kn", raw["load_kn"], circuit)
     x0 = to_si(_number(f"{w}: x0_mm", raw.get("x0_mm", 0.0), nonneg=True), "mm")
     if x0 > circuit.cylinder.stroke:
         raise ScenarioError(f"{w}: x0_mm: {x0 * 1e3:g} mm is beyond the stroke {circuit.cylinder.stroke * 1e3:g} mm")
@@ -169,7 +180,7 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
             raise ScenarioError(f"{where}.until: expected \"stop\", got {until!r}")
         if until == "stop" and action == "hold":
             raise ScenarioError(f"{where}.until: a hold step has no stop to run until")
-        f = load if "load_kn" not in st else to_si(_number(f"{where}.load_kn", st["load_kn"]), "kn")
+        f = load if "load_kn" not in st else _load(f"{where}.load_kn", st["load_kn"], circuit)
         steps.append(Step(COMMANDS[action], duration, until == "stop", f))
     name = raw.get("name", path.stem)
     return Scenario(circuit, tuple(steps), supply, x0, seed, sensors, solver, str(name))

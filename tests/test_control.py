@@ -221,6 +221,29 @@ def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn
     assert r.status == "done" and abs(r.error) < 5e-3, (r.status, r.fault, r.error)
 
 
+class _ShortSensor(Plant):
+    """A plant whose displacement sensor reads 4 mm short (mounted off)."""
+
+    def step(self, command, external_force=None):
+        r = super().step(command, external_force)
+        r.measured["x"] = r.measured["x"] - 4e-3
+        return r
+
+
+def test_sensor_feedback_takes_a_stop_its_sensor_reads_short_for_the_stop(dn20):
+    """A move to the 900 mm stop (DN20, 20 MPa) whose sensor reads 896 mm there, never within the
+    1 mm tolerance: the piston standing within 1 % of the stroke (9 mm) of the stop has reached
+    it, the move is done, not a blocked ram. The obstacle at 350 mm on the way to the same stop,
+    550 mm short of it, is still a fault."""
+    plant = _ShortSensor(dn20, supply_pressure=20e6, x0=0.7, seed=3)
+    r = run_move(plant, SensorFeedback(0.9, run_on_time=0.124), 0.9, settle=0.2)
+    assert r.status == "done" and r.fault == "", r.fault
+    assert r.final == pytest.approx(0.9, abs=1e-3)
+    plant = _Obstacle(dn20, supply_pressure=20e6, x0=0.3, seed=3)
+    r = run_move(plant, SensorFeedback(0.9, run_on_time=0.124), 0.9, settle=0.2)
+    assert r.status == "fault" and "blocked ram" in r.fault, r.fault
+
+
 def test_compare_writes_the_documented_summary(dn20, tmp_path):
     import json
 

@@ -186,6 +186,9 @@ STALL_TIME = 0.5
 #: mean's noise is 0.05 mm (the laser's 0.5 mm over 100 samples), so noise cannot fake the progress
 STALL_DISTANCE = 2e-3
 START_ALLOWANCE = 0.5
+#: a move to a stop that stands within this fraction of the stroke of the stop (by its sensor) has
+#: reached it: a sensor mounted or scaled off by up to 1 % of the stroke reads the stop there
+STOP_READING = 0.01
 
 REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from
 
@@ -364,7 +367,8 @@ class SensorFeedback(_CutOff):
     gives): position and speed from a 50 ms least-squares line through the sensor (over 10 ms
     the laser's noise makes the speed 20 % noisy, and the first noisy prediction past the
     target stops the valve early). A target at a stop: on until the sensor reads the piston
-    within ``tolerance`` of it.
+    within ``tolerance`` of it, or until the piston stands (as for a stall, below) within
+    :data:`STOP_READING` of the stroke from it: a sensor that reads the stop a few mm off.
 
     A piston that stands short of its target (its sensor's 50 ms mean less than
     :data:`STALL_DISTANCE` further the move's way) for ``stall_time`` [s], from
@@ -389,6 +393,7 @@ class SensorFeedback(_CutOff):
     def start(self, target, x0=None, t0=0.0):
         super().start(target, x0, t0)
         self._anchor, self._anchor_t = self.x0.copy(), np.full(self.n, t0)  # where the move last gained ground, when
+        self._at_stop = np.zeros(self.n, dtype=bool)  # a move to a stop standing where its sensor reads it
 
     def _trouble(self, time):
         if self._k == 0:
@@ -398,6 +403,9 @@ class SensorFeedback(_CutOff):
         self._anchor = np.where(ahead, at, self._anchor)
         self._anchor_t = np.where(ahead, time, self._anchor_t)
         stuck = time - np.maximum(self._anchor_t, self.t0 + START_ALLOWANCE) >= self.stall_time
+        at_stop = stuck & self.to_stop & (np.abs(self.target - at) <= STOP_READING * self.stroke)
+        self._at_stop |= at_stop
+        stuck &= ~at_stop
         if not stuck.any():
             return None
         words = np.full(self.n, "", dtype=object)
@@ -420,7 +428,7 @@ class SensorFeedback(_CutOff):
         cut = super()._should_stop(time, measured)
         if not self.to_stop.any():
             return cut
-        arrived = np.abs(_each(measured["x"], self.n, float) - self.target) <= self.tolerance
+        arrived = (np.abs(_each(measured["x"], self.n, float) - self.target) <= self.tolerance) | self._at_stop
         return np.where(self.to_stop, arrived, cut)
 
     def _position_speed(self, time, measured):

@@ -195,6 +195,23 @@ def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned)
     assert r.final < 0.36
 
 
+def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tuned):
+    """The same obstacle with no rest before the move: without the noise at rest the estimator
+    cannot weigh the stall's evidence, so it only flags it, once per ``stop_hold`` (50 ms) while
+    the drop stays gone, and runs on (before, the move ended "done" at 700 mm estimated with the
+    piston at 350). Flags that close are one stall: the valve goes off ``stall_time`` after its
+    first flag, which comes within 0.5 s of the block; the fault names where the estimate was
+    then, between the obstacle and the target."""
+    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    r = run_moves(plant, ctl, 0.7, settle=0.3)[0]
+    assert r.status == "fault" and "blocked ram" in r.fault, (r.status, r.fault)
+    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
+    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
+    said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
+    assert 0.35 <= said < 0.7 and r.final < 0.36
+
+
 def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn20):
     """The obstacle at 350 mm on the way to 700 mm (DN20, 20 MPa) under sensor feedback: its
     sensor's 50 ms mean gains its last 2 mm between 11 ms before the block (2 mm at 0.185 m/s)

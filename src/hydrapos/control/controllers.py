@@ -303,6 +303,11 @@ class PressureBased(_CutOff):
             raise ValueError(f"stall_time {stall_time:g} s: must be positive")
         self.stall_time = stall_time
         self._stall_since = np.full(n, np.nan)  # when the flow last stopped far from any stop
+        self._stall_last = np.full(n, np.nan)  # the last sample flagged so
+        self._stall_x = np.full(n, np.nan)  # the estimate when the stall began
+        # without the noise at rest to weigh its evidence by, the estimator flags a stall once per
+        # stop_hold while the drop stays gone (and runs on): flags this close are one stall
+        self._stall_gap = 2.0 * self.estimator.prm[:, EK.STOP_HOLD]
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
@@ -329,7 +334,12 @@ class PressureBased(_CutOff):
         self._v = d * o["flow"][0] / area
         self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
         stalled = (o["flags"][0] & EK.STALLED) > 0
-        self._stall_since = np.where(stalled, np.where(np.isnan(self._stall_since), time, self._stall_since), np.nan)
+        self._stall_last = np.where(stalled, time, self._stall_last)
+        # (a move to a stop keeps on where its estimate lags: the estimator re-zeros it within reach)
+        ongoing = stalled | (~self.to_stop & (time - self._stall_last <= self._stall_gap))
+        began = ongoing & np.isnan(self._stall_since)
+        self._stall_x = np.where(began, self._x, self._stall_x)
+        self._stall_since = np.where(ongoing, np.where(began, time, self._stall_since), np.nan)
         if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 
@@ -342,8 +352,8 @@ class PressureBased(_CutOff):
             return None
         words = np.full(self.n, "", dtype=object)
         for i in np.flatnonzero(stuck):
-            words[i] = (f"the flow stopped at {self._x[i] * 1e3:.0f} mm (estimated), "
-                        f"{abs(self.target[i] - self._x[i]) * 1e3:.0f} mm short of the target and far from any "
+            words[i] = (f"the flow stopped at {self._stall_x[i] * 1e3:.0f} mm (estimated), "
+                        f"{abs(self.target[i] - self._stall_x[i]) * 1e3:.0f} mm short of the target and far from any "
                         f"stop, for {self.stall_time:g} s: a blocked ram")
         return words
 

@@ -131,6 +131,11 @@ ERRORS = [
     (["steady", "--sweep", "5:31.5"], "START:STOP:COUNT"),
     (["steady", "--sweep", "30:5:3"], "START <= STOP"),
     (["steady", "--p-in", "abc"], "'abc' is not a valid float"),
+    # nan and inf are floats to click; each was a message about something else, or a run begun
+    (["steady", "--p-in", "nan"], "'--p-in': 'nan' is not a finite number"),
+    (["steady", "--p-in", "20", "--load-kn", "inf"], "'--load-kn': 'inf' is not a finite number"),
+    (["steady", "--sweep", "5:inf:3"], "both finite"),
+    (["compare", "--quick", "--out", "unused", "--rest", "inf"], "'--rest': 'inf' is not a finite number"),
     (["steady", "--direction", "sideways", "--p-in", "10"], "sideways"),
     (["steady", "--params", "/nonexistent/c.toml", "--p-in", "10"], "/nonexistent/c.toml: cannot read"),
     (["frobnicate"], "No such command"),

@@ -23,6 +23,25 @@ from hydrapos.units import from_si, to_si
 DEFAULT_PRESET = "paper-dn20"
 
 
+class FiniteFloat(click.FloatRange):
+    """A number, optionally within a range, that must be finite: click's own floats take nan
+    and inf, which pass every comparison a range makes or fail far from the option."""
+
+    name = "float"
+
+    def convert(self, value, param, ctx):
+        rv = super().convert(value, param, ctx)
+        if not np.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return rv
+
+    def _describe_range(self) -> str:
+        return super()._describe_range() if self.min is not None or self.max is not None else ""
+
+
+FINITE = FiniteFloat()
+
+
 def circuit_options(f):
     """``--preset NAME`` or ``--params FILE.toml``, wherever a circuit is needed."""
     f = click.option(
@@ -51,8 +70,8 @@ def parse_sweep(text: str) -> np.ndarray:
             raise ValueError
     except (ValueError, IndexError):
         raise click.BadParameter(f"{text!r} is not START:STOP:COUNT (e.g. 5:31.5:6)", param_hint="--sweep") from None
-    if count < 1 or not 0 < start <= stop:
-        raise click.BadParameter(f"{text!r} needs 0 < START <= STOP and COUNT >= 1", param_hint="--sweep")
+    if count < 1 or not 0 < start <= stop < np.inf:
+        raise click.BadParameter(f"{text!r} needs 0 < START <= STOP, both finite, and COUNT >= 1", param_hint="--sweep")
     return to_si(np.linspace(start, stop, count), "mpa")
 
 
@@ -117,9 +136,9 @@ def params_check(file):
 @cli.command()
 @circuit_options
 @click.option("--direction", type=click.Choice(sorted(DIRECTIONS)), help="Direction of motion (default: extend; both for --sweep).")
-@click.option("--p-in", "p_in", type=float, help="Main inlet pressure [MPa].")
-@click.option("--p-out", "p_out", type=float, default=0.0, show_default=True, help="Main return pressure [MPa].")
-@click.option("--load-kn", type=float, default=None, help="External force on the rod [kN], + pushes it in (default: the circuit's).")
+@click.option("--p-in", "p_in", type=FINITE, help="Main inlet pressure [MPa].")
+@click.option("--p-out", "p_out", type=FINITE, default=0.0, show_default=True, help="Main return pressure [MPa].")
+@click.option("--load-kn", type=FINITE, default=None, help="External force on the rod [kN], + pushes it in (default: the circuit's).")
 @click.option("--sweep", help="Inlet pressures START:STOP:COUNT [MPa] instead of --p-in.")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def steady(preset, params_file, direction, p_in, p_out, load_kn, sweep, as_json):
@@ -401,7 +420,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file, required=True,
               help="Write the calibration with the identified delays (may be the same file).")
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
-@click.option("--load-kn", "loads_kn", type=float, multiple=True,
+@click.option("--load-kn", "loads_kn", type=FINITE, multiple=True,
               help="Each log's load [kN], + pushing the rod in (a bench's applied load), once per log in "
                    "order (a face's log: for every cylinder in it); default 0. Logs at loads 5 kN apart make the "
                    "stop delays lines in the load.")
@@ -698,7 +717,7 @@ def _known_strategies(ctx, param, value):
                    "whether each strategy gets there and how long it holds the valve on against the stop "
                    "(time-based at margins of 25 and 150 %; to_stop.csv, to_stop.json, to_stop.png; DN20 about "
                    "a minute on 2 cores, both presets about 5).")
-@click.option("--rest", type=click.FloatRange(min=0.0, min_open=True), default=1.0,
+@click.option("--rest", type=FiniteFloat(min=0.0, min_open=True), default=1.0,
               help="Seconds at rest before each move, the controllers watching (their estimators learn the "
                    "supply's level there), in the grid, with --sequence and with --to-stop (default 1).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), callback=_new_folder, required=True,

@@ -353,9 +353,16 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
                             "cylinder[1]: no extend model for pipe 'DN10'"),
                            ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'"),
                            ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'"),
-                           ("delay_on_ms = 91.0", "delay_on_ms = -5.0", "cylinder_valve[1]: delay_on -0.005 out of range")):
+                           ("delay_on_ms = 91.0", "delay_on_ms = -5.0", "cylinder_valve[1]: delay_on_ms = -5: must be >= 0"),
+                           # the calibration's own settings and a model's force, each was taken as it came
+                           ("compression_air = 0.005", "compression_air = -1",
+                            "[calibration]: compression_air = -1: must be within 0 to 0.5"),
+                           ("compression_modulus_mpa = 2010.0", "compression_modulus_mpa = nan",
+                            "[calibration]: compression_modulus_mpa = nan: must be a finite number"),
+                           (re.search(r"force_kn = [^\n]+", text).group(0), "force_kn = inf",
+                            "model[1]: direction, k, force, areas or exponent out of range")):
         assert old in text, old
-        (tmp_path / "bad.toml").write_text(text.replace(old, new))
+        (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
         with pytest.raises(CalibrationError, match=re.escape(says)):
             Calibration.load(tmp_path / "bad.toml")
 

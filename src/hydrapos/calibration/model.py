@@ -175,15 +175,20 @@ class Calibration:
                 raise CalibrationError(f"{path}: model[{i}]: missing field {e.args[0]!r}") from None
             except (TypeError, ValueError) as e:
                 raise CalibrationError(f"{path}: model[{i}]: {e}") from None
-            if m.direction not in ("extend", "retract") or not (m.k > 0 and m.area_in > 0 and 0 < m.exponent < 2):
-                raise CalibrationError(f"{path}: model[{i}]: direction, k, areas or exponent out of range")
+            if m.direction not in ("extend", "retract") or not (m.k > 0 and m.area_in > 0 and 0 < m.exponent < 2
+                                                                and np.isfinite(m.k) and np.isfinite(m.force)):
+                raise CalibrationError(f"{path}: model[{i}]: direction, k, force, areas or exponent out of range")
             if not (np.isnan(m.stroke_k) or m.stroke_k > 0) or not (np.isnan(m.stroke_lag) or abs(m.stroke_lag) < 10.0):
                 raise CalibrationError(f"{path}: model[{i}]: stroke_k_si or stroke_lag_ms out of range")
             models[(m.pipe, m.direction)] = m
         if not models:
             raise CalibrationError(f"{path}: no [[model]] in the calibration")
         meta = doc.get("calibration", {})
-        delays = _delays_from_table(meta)
+        try:
+            delays = _delays_from_table(meta)
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"{path}: [calibration]: {e}") from None
+        _check_settings(delays, f"{path}: [calibration]")
         from hydrapos.calibration.supply import SupplyModel
 
         supply = SupplyModel.from_table(doc["supply"], str(path)) if "supply" in doc else None
@@ -209,14 +214,30 @@ class Calibration:
                 raise CalibrationError(f"{path}: cylinder_valve[{i}]: missing field {e.args[0]!r}") from None
             except (TypeError, ValueError) as e:
                 raise CalibrationError(f"{path}: cylinder_valve[{i}]: {e}") from None
-            wrong = [k for k, v in valve.items() if not np.isfinite(v) or (k in ("opening_dip", *_TIMES) and v < 0)]
-            if wrong:
-                raise CalibrationError(f"{path}: cylinder_valve[{i}]: {wrong[0]} {valve[wrong[0]]:g} out of range")
+            _check_settings(valve, f"{path}: cylinder_valve[{i}]")
             valves[str(row["cylinder"])] = valve
         return cls(models, str(meta.get("source", "")), str(meta.get("created", "")), delays, supply, cylinders, valves)
 
 
 _TIMES = ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract")
+#: what a delay or compression setting may be (SI): every one finite, and these within bounds
+_BOUNDS = {"compression_air": (0.0, 0.5), "compression_modulus": (0.0, np.inf), "compression_share_extend": (0.0, 1.0),
+           "compression_share_retract": (0.0, 1.0), "compression_release": (0.0, 1.0)}
+
+
+def _check_settings(values: dict[str, float], where: str) -> None:
+    """A calibration's delays and compression settings (and a valve's opening dip), or the
+    first that is wrong, named as its file writes it: each finite, a time (a delay, the dip)
+    >= 0 (to a microsecond: a delay moved along its pressure line may come out a rounding below
+    0), the compression's within :data:`_BOUNDS`."""
+    for name, v in values.items():
+        time = name.startswith(("delay_on", "delay_off", "opening_dip"))
+        lo, hi = (0.0, np.inf) if time else _BOUNDS.get(name, (-np.inf, np.inf))
+        if np.isfinite(v) and lo - (1e-6 if time else 0.0) <= v <= hi:
+            continue
+        key, shown = (("opening_dip_ms", v * 1e3) if name == "opening_dip" else next(iter(_delays_table({name: v}).items())))
+        why = ("a finite number" if not np.isfinite(v) else ">= 0" if hi == np.inf else f"within {lo:g} to {hi:g}")
+        raise CalibrationError(f"{where}: {key} = {shown:g}: must be {why}")
 
 
 def _delays_table(delays: dict[str, float]) -> dict[str, float]:

@@ -36,6 +36,7 @@ BAD_LOGS = [
     (LOG.replace("0.0010,1", "0.0002,1"), "row 4, column time_s: 0.0002 goes back from the previous"),
     (LOG.replace("0.0005,1", "0.0005,2"), "row 3, column valve_cmd: 2 is not -1, 0 or +1"),
     (LOG.replace("0.0005,1", ",1"), "row 3, column time_s: a value is required"),
+    (LOG.replace("0.0005,1", "inf,1"), "row 3, column time_s: inf is not a finite number"),
     ("", "the file is empty"),
     ("time_s,valve_cmd,p_in_mpa,p_out_mpa\n", "a header but no rows"),
 ]

@@ -83,7 +83,9 @@ def _numeric(path: Path, df, column: str, *, allow_missing: bool) -> np.ndarray:
     if not allow_missing:
         missing = np.flatnonzero(~np.isfinite(values))
         if missing.size:
-            raise DataError(f"{path}: row {df.index[missing[0]] + 2}, column {column}: a value is required here")
+            i = missing[0]
+            what = "a value is required here" if np.isnan(values[i]) else f"{values[i]:g} is not a finite number"
+            raise DataError(f"{path}: row {df.index[i] + 2}, column {column}: {what}")
     return values
 
 

@@ -1,6 +1,6 @@
 """Self-calibration of a face per cylinder, measured on simulator data.
 
-    python benchmarks/face.py [--json FILE] [--cylinders N] [--seed S]
+    python benchmarks/face.py [--json FILE] [--cylinders N] [--seed S] [--no-control] [--by-move]
 
 A face of N cylinders (default 24) whose valves have aged apart, as ``hydrapos experiment
 aged-face`` makes it (``hydrapos.experiments.face``: each valve's port coefficient times a
@@ -10,6 +10,9 @@ circuit and supply). Calibrated without a displacement sensor from two logs of t
 calibrate logs --self`` and ``--self --per-cylinder`` do; then estimated on three runs none of it
 saw (9, 18, 30 MPa, other seeds, partial moves between full ones). Prints:
 
+- with ``--by-move``, each move of the unseen runs taken apart: the mean over the cylinders of
+  how much the error changed over the move's first 0.4 s, from there to its valve-off, and over
+  the 0.6 s after (each cylinder with its own k and valve delays);
 - each cylinder's k found against the face's, beside the truth: the steady model's flow of that
   cylinder's circuit over the preset's (Eqs. 1-14), both over their face means;
 - over the cylinders, the median, 95th percentile and worst of each cylinder's worst stroke error
@@ -45,8 +48,9 @@ from hydrapos.calibration.strokes import self_calibrate
 from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
-from hydrapos.experiments.face import (CYLINDERS, SEED, WORK, aged_face, aged_further, band_quantiles, calibration_logs,
-                                      flow_ratios, learn_at_work, unseen_errors)
+from hydrapos.experiments.face import (CYLINDERS, SEED, UNSEEN_RUNS, WORK, aged_face, aged_further, band_quantiles,
+                                      calibration_logs, flow_ratios, learn_at_work, move_labels, unseen_errors,
+                                      unseen_moves)
 from hydrapos.experiments.face import names as cylinder_names
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
@@ -70,6 +74,8 @@ def main(argv=None):
     ap.add_argument("--cylinders", type=int, default=CYLINDERS, help=f"cylinders of the face (default {CYLINDERS})")
     ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the face's draws (default {SEED})")
     ap.add_argument("--no-control", action="store_true", help="leave the closed loop out")
+    ap.add_argument("--by-move", action="store_true",
+                    help="also split each unseen run's error by move (start / mid-move / after the off)")
     args = ap.parse_args(argv)
     base, circuits, draws = aged_face(args.cylinders, args.seed)
     names = cylinder_names(args.cylinders)
@@ -103,6 +109,8 @@ def main(argv=None):
     worst = unseen_errors(circuits, calibrations, base.cylinder.stroke)
     print("  each cylinder's worst stroke error on the unseen runs (mm), over the cylinders: median / p95 / worst")
     figures["errors_mm"] = print_bands(worst, 16)
+    if args.by_move:
+        figures["by_move_mm"] = print_by_move(unseen_moves(circuits, cal, base.cylinder.stroke))
     figures["in_service"] = in_service(base, circuits, names, cal, args.seed, control=not args.no_control)
     per = worst["own k and valve"].max(axis=0)
     j = int(np.argmax(per))
@@ -124,6 +132,20 @@ def print_bands(worst, width: int) -> dict:
         print(f"    {label:{width}s} " + ";  ".join(f"{b} {q['median']:.1f} / {q['p95']:.1f} / {q['max']:.1f}"
                                                   for b, q in per_band.items()))
     return found
+
+
+def print_by_move(split) -> dict:
+    """Print the mean over the cylinders of each move's error change (``unseen_moves``: start, the
+    first 0.4 s / mid-move / 0.6 s after the off) per unseen run, and return it."""
+    mean = split.mean(axis=1)  # (runs, moves, 3)
+    print("  each move's error change (mm, own k and valve, mean over the cylinders): start (its first 0.4 s) / "
+          "mid-move / 0.6 s after the off")
+    print(f"    {'move':20s}" + "".join(f"{p / 1e6:>19g} MPa" for p, _ in UNSEEN_RUNS))
+    for m, label in enumerate(move_labels()):
+        print(f"    {label:20s}" + "".join(f"{' / '.join(f'{v:+.1f}' for v in mean[i, m]):>23s}"
+                                          for i in range(len(UNSEEN_RUNS))))
+    return {f"{p / 1e6:g} MPa": {label: dict(zip(("start", "mid", "off"), mean[i, m].tolist()))
+                                 for m, label in enumerate(move_labels())} for i, (p, _) in enumerate(UNSEEN_RUNS)}
 
 
 def in_service(base, circuits, names, cal, seed, control=True) -> dict:

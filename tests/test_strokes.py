@@ -449,3 +449,21 @@ def test_hold_levels_pool_the_settled_rests_of_a_steady_supply():
     p = moved.channels["p_in"]
     for a, level in hold_levels(moved).items():
         assert level == pytest.approx(np.mean(p[a - 1000:a]), rel=1e-12)
+
+
+def test_a_run_s_error_split_by_move_by_hand():
+    """An error trace built by hand (1 kHz): extending from 0.5 s to 1.5 s, the error rises 0 -> 2
+    mm over the move's first 0.4 s, on to 5 mm by its last sample (1.499 s) and falls to 1 mm by
+    0.6 s after it; retracting from 2.2 s to 2.7 s it falls to -1 mm by 2.6 s and stays. Rows
+    (start, mid, off): (2, 3, -4) and (-2, 0, 0); the moves' labels as the face's unseen runs
+    name them, steps of one command in a row one move."""
+    from hydrapos.experiments.face import move_labels, move_split
+    from hydrapos.sim.plant import Step
+
+    t = np.arange(3000) * 1e-3
+    cmd = np.select([t < 0.4995, t < 1.4995, t < 2.1995, t < 2.6995], [0.0, 1.0, 0.0, -1.0], 0.0)
+    err = np.interp(t, [0.0, 0.5, 0.9, 1.499, 2.099, 2.2, 2.6, 3.0], [0.0, 0.0, 2.0, 5.0, 1.0, 1.0, -1.0, -1.0])
+    rows = move_split(err, t, cmd)
+    assert rows == pytest.approx(np.array([[2.0, 3.0, -4.0], [-2.0, 0.0, 0.0]]), abs=1e-9)
+    assert move_labels([Step(0, 1.0), Step(1, 20.0, True), Step(1, 0.4), Step(0, 1.0), Step(-1, 3.0), Step(0, 1.0),
+                        Step(-1, 2.0)]) == ["extend to the stop", "retract 3 s", "retract 2 s"]

@@ -93,6 +93,55 @@ def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration],
     return worst
 
 
+def move_split(err: np.ndarray, time: np.ndarray, cmd: np.ndarray, start: float = 0.4,
+               after: float = 0.6) -> np.ndarray:
+    """Per move (a run of one nonzero command) of a run's error trace ``err`` (estimate - piston):
+    how much the error changed over its first ``start`` s (the start), from there to its last
+    sample on (mid-move), and over ``after`` s past it (the run-on and any stop's re-zeroing),
+    each from the sample before; rows (start, mid, off), in the units of ``err``. The three add
+    up to the move's whole change, ``after`` s past its end."""
+    edges = np.flatnonzero(np.diff(cmd) != 0) + 1
+    bounds = np.r_[0, edges, len(cmd)]
+    rows = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if cmd[a] == 0:
+            continue
+        before = err[max(a - 1, 0)]
+        s = min(int(np.searchsorted(time, time[a] + start)), b - 1)
+        end = min(int(np.searchsorted(time, time[b - 1] + after)), len(err) - 1)
+        rows.append((err[s] - before, err[b - 1] - err[s], err[end] - err[b - 1]))
+    return np.array(rows).reshape(-1, 3)
+
+
+def unseen_moves(circuits: list[Circuit], calibration: Calibration, stroke: float) -> np.ndarray:
+    """Each cylinder's error [mm] on the runs it never saw (``UNSEEN_RUNS``) split by move
+    (:func:`move_split`), each cylinder estimated with its own from ``calibration``: (runs,
+    cylinders, moves, 3)."""
+    cylinders = names(len(circuits))
+    out = []
+    for p, seed in UNSEEN_RUNS:
+        per = []
+        for c, r in zip(cylinders, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN)):
+            log = r.as_log("unseen", displacement=False)
+            est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
+            x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
+            per.append(move_split(1e3 * (x - r.true["x"]), log.time, log.valve_cmd))
+        out.append(per)
+    return np.array(out)
+
+
+def move_labels(schedule=UNSEEN) -> list[str]:
+    """The moves of a schedule, as :func:`move_split` rows them (steps of one command in a row
+    are one move): "extend to the stop", "retract 3 s", ..."""
+    labels, last = [], 0
+    for step in schedule:
+        if step.command != 0 and step.command != last:
+            way = "extend" if step.command > 0 else "retract"
+            labels.append(f"{way} to the stop" if step.until_stop else f"{way} {step.duration:g} s")
+        last = step.command
+    return labels
+
+
 #: the day of work a face learns from after more service: (supply pressure [Pa], seed)
 WORK = (18e6, 21)
 

@@ -144,6 +144,10 @@ ERRORS = [
      "/nonexistent/cal.toml: its folder /nonexistent does not exist"),
     (["estimate", "log.parquet", "--calibration", "cal.toml", "-o", "e.parquet", "--plot", "/nonexistent/e.png"],
      "--plot': /nonexistent/e.png: its folder /nonexistent does not exist"),
+    # a figure's format is checked before the work (it was matplotlib's traceback after the estimate)
+    (["estimate", "log.parquet", "--calibration", "cal.toml", "-o", "e.parquet", "--plot", "e.txt"],
+     "--plot': e.txt: a figure must end in one of .avif, .eps"),
+    (["simulate", "scenario.toml", "-o", "run.parquet", "--plot", "run"], "--plot': run: a figure must end in one of"),
 ]
 
 

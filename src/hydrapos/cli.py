@@ -82,6 +82,20 @@ def _new_file(ctx, param, value):
     return value
 
 
+def _new_figure(ctx, param, value):
+    """A figure to write: its folder must exist and its name end in a format matplotlib draws
+    (.png, .svg, .pdf, ...), both checked before any work."""
+    value = _new_file(ctx, param, value)
+    if value is not None:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if value.suffix.lower().lstrip(".") not in formats:
+            raise click.BadParameter(f"{value}: a figure must end in one of "
+                                     f"{', '.join('.' + f for f in sorted(formats))}", param=param)
+    return value
+
+
 def _new_folder(ctx, param, value):
     """An output folder that exists or can be made (its nearest existing parent a folder one may
     write in): checked before any work, so that a long run does not fail at its end."""
@@ -210,8 +224,8 @@ def demo(full, out_dir):
 @click.argument("scenario", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file, required=True,
               help="Log to write: .parquet (metadata inside) or .csv (metadata in a .json beside it).")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
-              help="Also draw the run into this PNG.")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_figure,
+              help="Also draw the run into this figure (.png, .svg, .pdf, ...).")
 @click.option("--no-truth", is_flag=True, help="Write only the sensor channels, not the true_* columns.")
 def simulate(scenario, output, plot, no_truth):
     """Simulate one SCENARIO file (TOML) into a 2 kHz log (shared/DATA.md section 1)."""
@@ -468,8 +482,8 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
 @click.option("--pipe", help="Which pipe layout of the calibration (when it holds several).")
 @circuit_options
 @click.option("--cylinder", help="Only this cylinder, when the log holds several (default: every one).")
-@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_file,
-              help="Draw estimate against sensor (PNG); "
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), callback=_new_figure,
+              help="Draw estimate against sensor into this figure (.png, .svg, .pdf, ...); "
               "for several cylinders, every cylinder's estimated stroke over time.")
 @click.option("--observe-load", is_flag=True, help="Estimate an unknown load as the moves go (needs the calibration's "
               "supply relation, from `calibrate logs`).")

@@ -92,6 +92,9 @@ BAD = [
     (GOOD.replace("load_kn = 5.0", "load_kn = -1800"), "step[2].load_kn: -1800 kN is beyond the 1781 kN"),
     (GOOD.replace("load_kn = 5.0", "load_kn = nan"), "step[2].load_kn: expected a finite number, got nan"),
     (GOOD.replace("duration_s = 0.5", "duration_s = inf"), "step[2].duration_s: expected a finite number"),
+    # the sensors read 0-40 MPa (sim.sensors): at 200 MPa every p_in reading clipped, and the run went on
+    (GOOD.replace("supply_pressure_mpa = 25.0", "supply_pressure_mpa = 200"),
+     "supply_pressure_mpa: 200 MPa is beyond the pressure sensors' 40 MPa range"),
 ]
 
 

@@ -3,7 +3,7 @@
 .. code-block:: toml
 
     preset = "paper-dn20"            # or: params = "my-circuit.toml" (relative to this file)
-    supply_pressure_mpa = 31.5       # relief setting; default the circuit's
+    supply_pressure_mpa = 31.5       # relief setting, up to the sensors' 40; default the circuit's
     load_kn = 0.0                    # external force for every step (+ pushes the rod in)
     x0_mm = 0.0                      # initial position
     seed = 1                         # sensor noise: same seed, same log
@@ -125,6 +125,10 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
     supply = circuit.pump.relief_pressure
     if "supply_pressure_mpa" in raw:
         supply = to_si(_number(f"{w}: supply_pressure_mpa", raw["supply_pressure_mpa"], positive=True), "mpa")
+        full_scale = SensorSettings().pressure_range
+        if supply > full_scale:  # every reading at rest would clip: the log would say nothing true
+            raise ScenarioError(f"{w}: supply_pressure_mpa: {supply / 1e6:g} MPa is beyond the pressure sensors' "
+                                f"{full_scale / 1e6:g} MPa range")
     load = None
     if "load_kn" in raw:
         load = _load(f"{w}: load_kn", raw["load_kn"], circuit)

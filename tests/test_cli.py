@@ -135,6 +135,7 @@ ERRORS = [
     (["steady", "--p-in", "nan"], "'--p-in': 'nan' is not a finite number"),
     (["steady", "--p-in", "20", "--load-kn", "inf"], "'--load-kn': 'inf' is not a finite number"),
     (["steady", "--sweep", "5:inf:3"], "both finite"),
+    (["steady", "--sweep", "5:31.5:100000000"], "1 <= COUNT <= 10000"),  # (it ran the machine out of memory)
     (["compare", "--quick", "--out", "unused", "--rest", "inf"], "'--rest': 'inf' is not a finite number"),
     (["steady", "--direction", "sideways", "--p-in", "10"], "sideways"),
     (["steady", "--params", "/nonexistent/c.toml", "--p-in", "10"], "/nonexistent/c.toml: cannot read"),

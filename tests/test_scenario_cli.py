@@ -106,6 +106,19 @@ def test_bad_scenarios_name_file_and_field(tmp_path, text, message):
     assert str(path) in str(err.value) and message in str(err.value), str(err.value)
 
 
+def test_a_circuit_whose_relief_the_sensors_cannot_read_is_named_as_the_supply_it_gives(tmp_path):
+    """Without supply_pressure_mpa the supply is the circuit's relief pressure: a parameter file's
+    50 MPa is beyond the sensors' 40 MPa, and the error says where the 50 came from."""
+    from hydrapos.params import preset_path
+
+    params = preset_path("paper-dn20").read_text().replace("relief_pressure_mpa = 31.5", "relief_pressure_mpa = 50.0")
+    (tmp_path / "c.toml").write_text(params)
+    text = GOOD.replace('preset = "paper-dn20"', 'params = "c.toml"').replace("supply_pressure_mpa = 25.0\n", "")
+    with pytest.raises(ScenarioError, match=r"supply_pressure_mpa \(not given: the circuit's relief pressure\): 50 MPa "
+                                            r"is beyond the pressure sensors' 40 MPa range"):
+        load_scenario(write(tmp_path, text))
+
+
 def test_bad_scenario_from_a_real_process(tmp_path):
     path = write(tmp_path, GOOD.replace('action = "extend"', 'action = "jump"'))
     proc = subprocess.run([sys.executable, "-m", "hydrapos", "simulate", str(path), "-o", str(tmp_path / "r.parquet")],

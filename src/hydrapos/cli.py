@@ -61,8 +61,13 @@ def pick_circuit(preset: str | None, params_file: Path | None) -> Circuit:
     return load_preset(preset or DEFAULT_PRESET)
 
 
+#: the most points a --sweep takes (10 000 over 5-31.5 MPa: 2.6 kPa apart, finer than the sensors
+#: read; 2 s to solve and print); 10^8 ran the machine out of memory
+MAX_SWEEP = 10_000
+
+
 def parse_sweep(text: str) -> np.ndarray:
-    """``START:STOP:COUNT`` in MPa -> COUNT evenly spaced pressures [Pa]."""
+    """``START:STOP:COUNT`` in MPa -> COUNT evenly spaced pressures [Pa] (COUNT at most MAX_SWEEP)."""
     parts = text.split(":")
     try:
         start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
@@ -70,8 +75,9 @@ def parse_sweep(text: str) -> np.ndarray:
             raise ValueError
     except (ValueError, IndexError):
         raise click.BadParameter(f"{text!r} is not START:STOP:COUNT (e.g. 5:31.5:6)", param_hint="--sweep") from None
-    if count < 1 or not 0 < start <= stop < np.inf:
-        raise click.BadParameter(f"{text!r} needs 0 < START <= STOP, both finite, and COUNT >= 1", param_hint="--sweep")
+    if not 1 <= count <= MAX_SWEEP or not 0 < start <= stop < np.inf:
+        raise click.BadParameter(f"{text!r} needs 0 < START <= STOP, both finite, and 1 <= COUNT <= {MAX_SWEEP}",
+                                 param_hint="--sweep")
     return to_si(np.linspace(start, stop, count), "mpa")
 
 

@@ -122,13 +122,14 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
             raise ScenarioError(f"{w}: preset: {e}") from None
     else:
         circuit = load_circuit(path.parent / str(raw["params"]))
-    supply = circuit.pump.relief_pressure
+    supply, field = circuit.pump.relief_pressure, "supply_pressure_mpa (not given: the circuit's relief pressure)"
     if "supply_pressure_mpa" in raw:
         supply = to_si(_number(f"{w}: supply_pressure_mpa", raw["supply_pressure_mpa"], positive=True), "mpa")
-        full_scale = SensorSettings().pressure_range
-        if supply > full_scale:  # every reading at rest would clip: the log would say nothing true
-            raise ScenarioError(f"{w}: supply_pressure_mpa: {supply / 1e6:g} MPa is beyond the pressure sensors' "
-                                f"{full_scale / 1e6:g} MPa range")
+        field = "supply_pressure_mpa"
+    full_scale = SensorSettings().pressure_range
+    if supply > full_scale:  # every reading at rest would clip: the log would say nothing true
+        raise ScenarioError(f"{w}: {field}: {supply / 1e6:g} MPa is beyond the pressure sensors' "
+                            f"{full_scale / 1e6:g} MPa range")
     load = None
     if "load_kn" in raw:
         load = _load(f"{w}: load_kn", raw["load_kn"], circuit)

@@ -4,7 +4,9 @@ import json
 import subprocess
 import sys
 import tomllib
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hydrapos.cli import main
@@ -185,3 +187,31 @@ def test_bad_parameter_file_from_a_real_process(tmp_path):
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip() == f"hydrapos: error: {path}: circuit.cylinder.rod_mm: rod diameter 200 mm must be < bore 180 mm"
+
+
+def test_a_log_simulated_on_another_circuit_is_said_once_per_circuit(dn20, dn10):
+    """A simulator's log names its circuit in its metadata; read with another (a DN10 bench's logs
+    calibrated as the default DN20 ran without a word) it is a warning naming the first such log,
+    once per circuit; a field log (no circuit named) and the same circuit say nothing."""
+    import warnings
+    from dataclasses import replace
+
+    from hydrapos.cli import warn_other_circuit
+    from hydrapos.io.tables import Log
+
+    def log(name, circuit=None):
+        meta = {} if circuit is None else {"circuit": circuit}
+        return Log(Path(name), np.zeros(2), np.zeros(2), {}, metadata=meta)
+
+    logs = [log("a.parquet", "paper-dn10"), log("b.parquet", "paper-dn10"), log("c.parquet"),
+            log("d.parquet", "paper-dn20")]
+    with pytest.warns(UserWarning) as said:
+        warn_other_circuit(logs, dn20)
+    assert [str(w.message) for w in said] == [
+        "a.parquet: simulated on circuit 'paper-dn10' (its metadata), read here with 'paper-dn20' "
+        "(--preset or --params chooses the circuit)"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_other_circuit(logs[2:], dn20)
+        warn_other_circuit(logs[:2], dn10)
+        warn_other_circuit(logs, replace(dn20, name=""))  # a parameter file without a name

@@ -61,6 +61,21 @@ def pick_circuit(preset: str | None, params_file: Path | None) -> Circuit:
     return load_preset(preset or DEFAULT_PRESET)
 
 
+def warn_other_circuit(logs, circuit: Circuit) -> None:
+    """A warning (one line) for each circuit other than ``circuit`` that the logs' metadata say
+    they were simulated on (a simulator's log names its circuit; a field log names none)."""
+    import warnings
+
+    seen = {}
+    for lg in logs:
+        named = lg.metadata.get("circuit")
+        if isinstance(named, str) and circuit.name and named != circuit.name:
+            seen.setdefault(named, lg.name)
+    for named, first in seen.items():
+        warnings.warn(f"{first}: simulated on circuit {named!r} (its metadata), read here with {circuit.name!r} "
+                      f"(--preset or --params chooses the circuit)")
+
+
 #: the most points a --sweep takes (10 000 over 5-31.5 MPa: 2.6 kPa apart, finer than the sensors
 #: read; 2 s to solve and print); 10^8 ran the machine out of memory
 MAX_SWEEP = 10_000
@@ -363,6 +378,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
         raise click.UsageError("--json with --self goes with --per-cylinder (the per-cylinder table)")
     echo = (lambda text: None) if as_json else click.echo  # JSON alone on standard output
     data = [lg for p in logs for lg in read_logs(p)]
+    warn_other_circuit(data, circuit)
     if per_cylinder:
         need_cylinders([lg.name for lg in data if lg.cylinder is None])
     if self_cal:
@@ -456,6 +472,7 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
         raise click.UsageError(f"--load-kn given {len(loads_kn)} time(s) for {len(logs)} log(s): give it once per log")
     circuit = pick_circuit(preset, params_file)
     files = [read_logs(p) for p in logs]  # a face's file: each of its cylinders, under the file's load
+    warn_other_circuit([lg for f in files for lg in f], circuit)
     data = [lg for f in files for lg in f]
     loads = [v * 1e3 for v, f in zip(loads_kn, files) for _ in f] if loads_kn else None
     cal, rms = identify_delays(data, Calibration.load(cal_file), circuit.cylinder.stroke, pipe, loads=loads)
@@ -514,6 +531,7 @@ def estimate(log, cal_file, output, pipe, preset, params_file, cylinder, plot, o
         raise click.BadParameter(f"{output}: the estimate must end in .parquet or .csv", param_hint="-o")
     logs = [read_log(log, cylinder=cylinder)] if cylinder is not None else read_logs(log)
     circuit = pick_circuit(preset, params_file)
+    warn_other_circuit(logs, circuit)
     cal = Calibration.load(cal_file)
     if observe_load and cal.supply is None:
         raise click.UsageError(f"{cal_file}: --observe-load needs a supply relation ([supply]), which this "

@@ -472,8 +472,8 @@ def calibrate_delays(logs, cal_file, output, pipe, loads_kn, preset, params_file
         raise click.UsageError(f"--load-kn given {len(loads_kn)} time(s) for {len(logs)} log(s): give it once per log")
     circuit = pick_circuit(preset, params_file)
     files = [read_logs(p) for p in logs]  # a face's file: each of its cylinders, under the file's load
-    warn_other_circuit([lg for f in files for lg in f], circuit)
     data = [lg for f in files for lg in f]
+    warn_other_circuit(data, circuit)
     loads = [v * 1e3 for v, f in zip(loads_kn, files) for _ in f] if loads_kn else None
     cal, rms = identify_delays(data, Calibration.load(cal_file), circuit.cylinder.stroke, pipe, loads=loads)
     cal.save(output)

@@ -123,6 +123,7 @@ ERRORS = [
     (["steady", "--p-in", "2", "--p-out", "1.67", "--load-kn", "100"], "cannot move the piston (extend"),
     (["steady", "--preset", "nope", "--p-in", "10"], "unknown preset 'nope'"),
     (["params", "show", "nope"], "unknown preset 'nope'"),
+    (["params", "show", "my-circuit.toml"], "a parameter file is checked with `hydrapos params check my-circuit.toml`"),
     (["steady", "--preset", "paper-dn20", "--params", "x.toml", "--p-in", "10"], "not both"),
     (["steady"], "give --p-in or --sweep"),
     (["compare", "--quick", "--out", "unused", "--strategy", "pressure-based", "--strategy", "by-guess"],

@@ -152,6 +152,9 @@ def params():
 @click.argument("preset")
 def params_show(preset):
     """Print the TOML of a built-in PRESET, with the source of every value."""
+    if preset not in preset_names() and (preset.endswith(".toml") or Path(preset).exists()):
+        raise click.UsageError(f"{preset!r} is not a built-in preset ({', '.join(preset_names())}); "
+                               f"a parameter file is checked with `hydrapos params check {preset}`")
     click.echo(preset_path(preset).read_text(encoding="utf-8"), nl=False)
 
 

@@ -78,18 +78,25 @@ def calibration_logs(circuits: list[Circuit]) -> list[Log]:
             for p, seed in CAL_RUNS for c, r in zip(names(len(circuits)), Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
 
 
-def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float) -> dict[str, np.ndarray]:
-    """Each cylinder's worst stroke error [mm] on the runs it never saw (``UNSEEN_RUNS``), as
-    (runs, cylinders), per calibration (each cylinder estimated with its own from it)."""
+def _unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float):
+    """The runs none of the calibration saw (``UNSEEN_RUNS``), each cylinder estimated with its own
+    from each calibration: (run index, cylinder index, label, the log, the error trace [mm])."""
     cylinders = names(len(circuits))
-    worst = {label: np.zeros((len(UNSEEN_RUNS), len(circuits))) for label in calibrations}
     for i, (p, seed) in enumerate(UNSEEN_RUNS):
         for j, (c, r) in enumerate(zip(cylinders, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
             log = r.as_log("unseen", displacement=False)
             for label, calibration in calibrations.items():
                 est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
                 x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
-                worst[label][i, j] = 1e3 * np.max(np.abs(x - r.true["x"]))
+                yield i, j, label, log, 1e3 * (x - r.true["x"])
+
+
+def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float) -> dict[str, np.ndarray]:
+    """Each cylinder's worst stroke error [mm] on the runs it never saw (``UNSEEN_RUNS``), as
+    (runs, cylinders), per calibration (each cylinder estimated with its own from it)."""
+    worst = {label: np.zeros((len(UNSEEN_RUNS), len(circuits))) for label in calibrations}
+    for i, j, label, _, err in _unseen_errors(circuits, calibrations, stroke):
+        worst[label][i, j] = np.max(np.abs(err))
     return worst
 
 
@@ -117,17 +124,9 @@ def unseen_moves(circuits: list[Circuit], calibration: Calibration, stroke: floa
     """Each cylinder's error [mm] on the runs it never saw (``UNSEEN_RUNS``) split by move
     (:func:`move_split`), each cylinder estimated with its own from ``calibration``: (runs,
     cylinders, moves, 3)."""
-    cylinders = names(len(circuits))
-    out = []
-    for p, seed in UNSEEN_RUNS:
-        per = []
-        for c, r in zip(cylinders, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN)):
-            log = r.as_log("unseen", displacement=False)
-            est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
-            x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
-            per.append(move_split(1e3 * (x - r.true["x"]), log.time, log.valve_cmd))
-        out.append(per)
-    return np.array(out)
+    split = [move_split(err, log.time, log.valve_cmd)
+             for *_, log, err in _unseen_errors(circuits, {"": calibration}, stroke)]
+    return np.array(split).reshape(len(UNSEEN_RUNS), len(circuits), *split[0].shape)
 
 
 def move_labels(schedule=UNSEEN) -> list[str]:

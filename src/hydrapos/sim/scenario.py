@@ -126,10 +126,6 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
     if "supply_pressure_mpa" in raw:
         supply = to_si(_number(f"{w}: supply_pressure_mpa", raw["supply_pressure_mpa"], positive=True), "mpa")
         field = "supply_pressure_mpa"
-    full_scale = SensorSettings().pressure_range
-    if supply > full_scale:  # every reading at rest would clip: the log would say nothing true
-        raise ScenarioError(f"{w}: {field}: {supply / 1e6:g} MPa is beyond the pressure sensors' "
-                            f"{full_scale / 1e6:g} MPa range")
     load = None
     if "load_kn" in raw:
         load = _load(f"{w}: load_kn", raw["load_kn"], circuit)
@@ -152,6 +148,9 @@ def parse_scenario(raw: dict[str, Any], path: Path) -> Scenario:
         if not isinstance(noise, bool):
             raise ScenarioError(f"{w}: sensors.noise: expected true or false, got {noise!r}")
         sensors = SensorSettings(displacement=disp, noise=noise)
+    if supply > sensors.pressure_range:  # every reading at rest would clip: the log would say nothing true
+        raise ScenarioError(f"{w}: {field}: {supply / 1e6:g} MPa is beyond the pressure sensors' "
+                            f"{sensors.pressure_range / 1e6:g} MPa range")
     solver = SolverSettings()
     if "solver" in raw:
         s = raw["solver"]

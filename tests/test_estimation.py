@@ -406,6 +406,27 @@ def test_at_a_reversal_the_old_flow_ends_without_the_loads_run_on_by_hand():
         assert o["x"][-1] == pytest.approx(expected, rel=1e-4)
 
 
+def test_an_extension_from_the_retracted_stop_starts_undrained_whether_or_not_the_stop_was_seen():
+    """delay_on 80 ms after a retraction from mid-stroke (the rod-less chamber drained),
+    delay_on_undrained 30 ms otherwise; no stop delays, 20 MPa throughout (so no drop to detect a
+    stop by). Retracting 0.184712 m/s (Q = 5e-6 sqrt(A1 p_in - F) = 5e-6 sqrt(272740), over A1),
+    extending 0.13879 m/s. Retract 1 s from 0.5 m (at once: delay_on_retract 0): the estimate ends
+    at 0.5 - 0.184712 * 0.9995 = 0.31538 m (the first sample has no time step), mid-stroke; the
+    extension 1 s later then starts 80 ms after its command and ends at 0.31538 + 0.13879 * 0.920. From 0.1 m the estimate runs into the retracted stop (clamped at 0, no stop
+    detected): there the rod-less chamber is its dead volume, nothing drained, and the extension
+    starts after 30 ms: 0.13879 * 0.970. Each within one sample's travel (0.07 mm)."""
+    from hydrapos.estimation.estimator import EstimatorSettings
+
+    settings = EstimatorSettings(delay_on=0.080, delay_on_undrained=0.030, delay_on_retract=0.0, delay_off=0.0)
+    t = np.arange(0, 8000) * 0.0005
+    cmd = np.select([t < 1.0, t < 2.0, t < 3.0], [-1.0, 0.0, 1.0], 0.0)
+    for x0, expected in ((0.5, 0.5 - 0.184712 * 0.9995 + 0.13879 * 0.920), (0.1, 0.13879 * 0.970)):
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=x0, settings=settings)
+        o = est.update(t, cmd, np.full(8000, 20e6), np.zeros(8000))
+        assert not (o["flags"] & FLAGS["stop_detected"]).any()
+        assert o["x"][-1] == pytest.approx(expected, abs=1e-4)
+
+
 def test_stop_delays_identified_at_two_loads_follow_the_load(dn20, calibration):
     """Sensor logs of the working cycle at 18 MPa with no load and with 15 kN: the stop delays
     become lines in the load, a load pushing the rod in shortening the extension's run-on and

@@ -78,11 +78,14 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
                 window = err[:, a:stop + 1] - err[:, a - 1:a]
                 d = int(cmd[a])
                 at_end = o["x"][:, a - 1] >= stroke if d < 0 else o["x"][:, a - 1] <= 0.0
-                own_start = (a > 0) & at_end & _ended_at_stop(cmd, stopped, a, x0, stroke)
                 if d > 0:  # an extension starts apart unless it follows a retraction from mid-stroke (its
-                    # rod-less chamber drained) after a rest
+                    # rod-less chamber drained) after a rest: at the retracted stop, detected or only
+                    # reached by the estimate, that chamber is its dead volume
                     last = cmd[:a][cmd[:a] != 0]
-                    own_start |= not (last.size and last[-1] < 0) or cmd[a - 1] < 0  # (a reversal)
+                    own_start = ((a > 0) & at_end) | (not (last.size and last[-1] < 0) or cmd[a - 1] < 0)  # (a reversal)
+                else:  # a retraction from the extended stop, where the stop was detected (the valve held on
+                    # against it, filling the rod-less chamber to the supply pressure)
+                    own_start = (a > 0) & at_end & _ended_at_stop(cmd, stopped, a, x0, stroke)
                 good = np.isfinite(window)
                 sq, count = np.where(good, window, 0.0) ** 2 @ np.ones(window.shape[1]), good.sum(axis=1)
                 keep = ~stopped[:, a:b].any(axis=1)  # moves that end on a stop are left out (the stop re-zeros them)

@@ -374,13 +374,17 @@ def _kernel(observer):
                     dp_ref = p_hold - p_ref if have_hold > 0.0 else 0.0
                     load_at_rest = load if raw == 0.0 else 0.0
                     # an extension after a retraction from mid-stroke starts later: the rod-less
-                    # chamber rests drained below 0 gauge, its air expanded (at the retracted stop
-                    # it is no longer than its dead volume; after an extension it is locked full)
-                    drained = st[LAST_DIR] < 0.0 and st[REVERSAL] == 0.0 and not (at_stop > 0.0 and x <= 0.0)
+                    # chamber rests drained below 0 gauge, its air expanded. At the retracted stop it
+                    # is no longer than its dead volume, whether the stop was detected or the estimate
+                    # only ran into it (a valve-off as the piston arrives: the arrival's ringing hides
+                    # the stop from the detector); after an extension it is locked full
+                    drained = st[LAST_DIR] < 0.0 and st[REVERSAL] == 0.0 and x > 0.0
                     on_e = max((on_e0 if drained else on_eu0) + s_on_e * dp_ref, 0.0)
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
-                    # a retraction from the extended stop starts apart: reaching the stop filled the
-                    # rod-less chamber to the supply pressure, and the check valve locked it there
+                    # a retraction from the extended stop starts apart: the valve held on against the
+                    # stop filled the rod-less chamber to the supply pressure, and the check valve
+                    # locked it there (so only a detected stop: one the estimate ran into may have
+                    # been left as the piston arrived, the chamber at its moving pressure)
                     on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing

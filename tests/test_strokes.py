@@ -268,7 +268,9 @@ def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
     circuit's at its own opening dip, come within 12 ms of those the circuit with that very
     valve gives (measured: 10.2 ms at most, A's retraction start; the rest within 6), and the
     slow valve's cylinder, on a run none of it saw at 30 MPa, within 11 mm with them (measured
-    9.8) where the face's delays (its valve matched to the median dip) leave 15.8."""
+    9.8) where the face's delays (its valve matched to the median dip) leave 15.8. Each valve's
+    run-on keeps full speed for its dead time and half its closing (the preset's 20 + 40/2 ms
+    times 1, 2 and 3: 40, 80 and 120 ms), read off at its dip within 10 ms."""
     from dataclasses import replace
 
     from hydrapos.calibration.valve import circuit_delays, with_valve_response
@@ -284,6 +286,8 @@ def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
         truth = circuit_delays([], circuit, "DN20")[0]
         for k in ("delay_on", "delay_off", "delay_on_retract", "delay_off_retract"):
             assert abs(cal.cylinder_valves[c][k] - truth[k]) <= 12e-3, (c, k)
+    for c, hold in zip("ABC", (0.040, 0.080, 0.120)):
+        assert cal.cylinder_valves[c]["run_on_hold"] == pytest.approx(hold, abs=10e-3), c
     r = Plant(circuits[2], supply_pressure=30e6, seed=13).run(UNSEEN)[0]
     log = r.as_log("unseen", displacement=False)
     errors = []
@@ -342,7 +346,8 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
     from dataclasses import replace
 
     cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=False)
-    valves = {"A": {"opening_dip": 0.0367, "delay_on": 0.091, "delay_off_retract": 0.047, "delay_load_off": -1e-6}}
+    valves = {"A": {"opening_dip": 0.0367, "delay_on": 0.091, "delay_off_retract": 0.047, "delay_load_off": -1e-6,
+                    "run_on_hold": 0.062}}
     replace(cal, cylinders={("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}, cylinder_valves=valves).save(tmp_path / "ok.toml")
     back = Calibration.load(tmp_path / "ok.toml")
     assert back.cylinders == {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}
@@ -354,6 +359,7 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
                            ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'"),
                            ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'"),
                            ("delay_on_ms = 91.0", "delay_on_ms = -5.0", "cylinder_valve[1]: delay_on_ms = -5: must be >= 0"),
+                           ("run_on_hold_ms = 62.0", "run_on_hold_ms = -1.0", "cylinder_valve[1]: run_on_hold_ms = -1: must be >= 0"),
                            # the calibration's own settings and a model's force, each was taken as it came
                            ("compression_air = 0.005", "compression_air = -1",
                             "[calibration]: compression_air = -1: must be within 0 to 0.5"),

@@ -231,7 +231,7 @@ def _check_settings(values: dict[str, float], where: str) -> None:
     >= 0 (to a microsecond: a delay moved along its pressure line may come out a rounding below
     0), the compression's within :data:`_BOUNDS`."""
     for name, v in values.items():
-        time = name.startswith(("delay_on", "delay_off", "opening_dip"))
+        time = name.startswith(("delay_on", "delay_off", "opening_dip", "run_on_hold"))
         lo, hi = (0.0, np.inf) if time else _BOUNDS.get(name, (-np.inf, np.inf))
         if np.isfinite(v) and lo - (1e-6 if time else 0.0) <= v <= hi:
             continue
@@ -261,8 +261,8 @@ def _delays_table(delays: dict[str, float]) -> dict[str, float]:
 
 def _delays_from_table(table) -> dict[str, float]:
     """The settings :func:`_delays_table` writes, back in SI (fields it does not know are left)."""
-    delays = {n: float(table[f"{n}_ms"]) / 1e3 for n in (*_TIMES, "delay_on_undrained", "delay_on_retract_stop")
-              if f"{n}_ms" in table}
+    delays = {n: float(table[f"{n}_ms"]) / 1e3 for n in (*_TIMES, "delay_on_undrained", "delay_on_retract_stop",
+                                                          "run_on_hold") if f"{n}_ms" in table}
     for n in _TIMES:
         slope = n.replace("delay_", "delay_slope_")
         if f"{slope}_ms_per_mpa" in table:

@@ -342,7 +342,7 @@ def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: 
         return cal
     from hydrapos.calibration.valve import cylinder_delays
 
-    face = {k: v for k, v in cal.delays.items() if k.startswith("delay_")}
+    face = {k: v for k, v in cal.delays.items() if k.startswith("delay_") or k == "run_on_hold"}  # the valve's
     return replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, face))
 
 

@@ -133,7 +133,17 @@ def _identified(circuit: Circuit, pipe: str, pressure: float, seed: int) -> dict
         [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{load / 1e3:g}kN")
         for i, load in enumerate((0.0, LOAD))]
     found = identify_delays(cycles, models, circuit.cylinder.stroke, pipe, loads=[0.0, LOAD])[0].delays
-    return {k: v for k, v in found.items() if k.startswith("delay_")}
+    return {**{k: v for k, v in found.items() if k.startswith("delay_")}, "run_on_hold": run_on_hold(circuit)}
+
+
+def run_on_hold(circuit: Circuit) -> float:
+    """How long [s] after a valve-off the piston keeps its full speed (``EstimatorSettings.run_on_hold``):
+    the valve's dead time and the first half of its closing, after which its shrinking port
+    slows the flow. Assumed, named: the valve's response sets the run-on's shape (the hoses' and
+    chambers' part of it, in the stop delays, is the circuit's); on the presets 20 + 40/2 = 40 ms,
+    the estimator's default. A valve that ages slower keeps its full speed longer: the face's
+    slowest (x 2.57, 101 ms) left a 5 mm lag in its estimate's run-on with the preset's 40 ms."""
+    return circuit.valve.dead_time + 0.5 * circuit.valve.closing_time
 
 
 def _probe_dip(circuit: Circuit, pressure: float, seed: int) -> float:
@@ -184,6 +194,7 @@ def with_circuit_delays(calibration: Calibration, logs: list[Log], circuit: Circ
     said = (f"valve matched to the logs' opening dips ({valve}, closing {v.closing_time * 1e3:.1f} ms); its delays "
             f"from the circuit: " + ", ".join(f"{k.removeprefix('delay_')} {found[k] * 1e3:.0f} ms" for k in
                                               ("delay_on", "delay_off", "delay_on_undrained", "delay_on_retract",
-                                               "delay_off_retract", "delay_on_retract_stop") if k in found))
+                                               "delay_off_retract", "delay_on_retract_stop") if k in found)
+            + f", run-on at full speed {found['run_on_hold'] * 1e3:.0f} ms")
     source = f"{calibration.source}; valve delays from the circuit, its valve matched to the logs' opening ({valve})"
     return dataclasses.replace(calibration, delays={**calibration.delays, **found}, source=source), said, matched

@@ -412,9 +412,10 @@ def test_an_extension_from_the_retracted_stop_starts_undrained_whether_or_not_th
     stop by). Retracting 0.184712 m/s (Q = 5e-6 sqrt(A1 p_in - F) = 5e-6 sqrt(272740), over A1),
     extending 0.13879 m/s. Retract 1 s from 0.5 m (at once: delay_on_retract 0): the estimate ends
     at 0.5 - 0.184712 * 0.9995 = 0.31538 m (the first sample has no time step), mid-stroke; the
-    extension 1 s later then starts 80 ms after its command and ends at 0.31538 + 0.13879 * 0.920. From 0.1 m the estimate runs into the retracted stop (clamped at 0, no stop
-    detected): there the rod-less chamber is its dead volume, nothing drained, and the extension
-    starts after 30 ms: 0.13879 * 0.970. Each within one sample's travel (0.07 mm)."""
+    extension 1 s later then starts 80 ms after its command and ends at 0.31538 + 0.13879 * 0.920.
+    From 0.1 m the estimate runs into the retracted stop (clamped at 0, no stop detected): there
+    the rod-less chamber is its dead volume, nothing drained, and the extension starts after
+    30 ms: 0.13879 * 0.970. Each within one sample's travel (0.07 mm)."""
     from hydrapos.estimation.estimator import EstimatorSettings
 
     settings = EstimatorSettings(delay_on=0.080, delay_on_undrained=0.030, delay_on_retract=0.0, delay_off=0.0)

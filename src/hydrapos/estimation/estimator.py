@@ -96,8 +96,10 @@ class EstimatorSettings:
       rate until the stop delay, while the piston slows from about this long after the command
       on (the valve's 20 ms dead time and the first half of its 40 ms closing on the presets;
       the simulated stop at 31.5 MPa extending: full speed ~40 ms, then close to an exponential
-      of 71 ms). The output x follows that shape: the speed at ``run_on_hold`` decaying over
-      delay_off - run_on_hold (so the same distance as that speed to the stop delay), what the
+      of 71 ms; self-calibration takes it from the valve it matched, per cylinder from each
+      valve's own: ``calibration.valve.run_on_hold``). The output x follows that shape: the
+      speed at ``run_on_hold`` decaying over delay_off - run_on_hold (so the same distance as
+      that speed to the stop delay), what the
       integration ran beyond it held back and let go at the same pace. Only the output between
       the off command and the next: the end of a move, the state, what the controllers and the
       next move start from, are the integration's (``identify_delays`` fits the delays to it);

@@ -340,10 +340,9 @@ def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: 
     cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
     if matched is None:
         return cal
-    from hydrapos.calibration.valve import cylinder_delays
+    from hydrapos.calibration.valve import cylinder_delays, valve_settings
 
-    face = {k: v for k, v in cal.delays.items() if k.startswith("delay_") or k == "run_on_hold"}  # the valve's
-    return replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, face))
+    return replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, valve_settings(cal.delays)))
 
 
 def need_cylinders(unnamed: list[str]) -> None:

@@ -133,7 +133,13 @@ def _identified(circuit: Circuit, pipe: str, pressure: float, seed: int) -> dict
         [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{load / 1e3:g}kN")
         for i, load in enumerate((0.0, LOAD))]
     found = identify_delays(cycles, models, circuit.cylinder.stroke, pipe, loads=[0.0, LOAD])[0].delays
-    return {**{k: v for k, v in found.items() if k.startswith("delay_")}, "run_on_hold": run_on_hold(circuit)}
+    return valve_settings({**found, "run_on_hold": run_on_hold(circuit)})
+
+
+def valve_settings(delays: dict[str, float]) -> dict[str, float]:
+    """The settings of ``delays`` that are the valve's (a face's cylinders each have their own): its
+    delays and its run-on's full-speed hold, not the chamber's compression."""
+    return {k: v for k, v in delays.items() if k.startswith("delay_") or k == "run_on_hold"}
 
 
 def run_on_hold(circuit: Circuit) -> float:

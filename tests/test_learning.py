@@ -209,8 +209,10 @@ def test_the_learner_follows_a_valve_over_its_memory(face, dn20):
 def test_stroke_reference_recovers_the_lag_and_k_strokes_were_made_with(factors, lag, durations):
     """Strokes made by hand to the model ln k_s = ln k_c − lag/T: cylinder c's window of T s (whole
     0.5 ms samples) at the p_in that makes V / ∫ √(A_in·p_in − A_out·p_out − F) dt = k_c·exp(−lag/T).
-    The fit within cylinders gives the lag, and stroke_k the geometric mean of the k_c (durations
-    at least 20 % apart: 10 % is the least ``stroke_reference`` reads a lag from)."""
+    The fit within cylinders gives the lag, and stroke_k the k one least-squares fit to all the
+    cylinders' strokes, residuals k/k_c − 1, makes of them: d/dk Σ (k/k_c − 1)² = 0 gives
+    k = Σ(1/k_c) / Σ(1/k_c²) (durations at least 20 % apart: 10 % is the least ``stroke_reference``
+    reads a lag from)."""
     a_in, a_out, k, force, p_out, dt = 0.0254, 0.0141, 5e-6, 20e3, 0.2e6, 5e-4
     volume = 0.9 * a_in
     model = FlowModel("DN20", "extend", "orifice", a_in, a_out, k, force, 0.5)
@@ -225,7 +227,8 @@ def test_stroke_reference_recovers_the_lag_and_k_strokes_were_made_with(factors,
                                       np.full(n, dt), p_in))
     found_k, found_lag = stroke_reference(strokes, model, volume)
     assert found_lag == pytest.approx(lag, abs=1e-9)
-    assert found_k == pytest.approx(k * np.exp(np.mean(np.log(factors))), rel=1e-9)
+    f = np.array(factors)
+    assert found_k == pytest.approx(k * np.sum(1 / f) / np.sum(1 / f ** 2), rel=1e-9)
 
 
 def test_stroke_reference_needs_strokes_of_two_durations():

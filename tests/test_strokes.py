@@ -241,8 +241,9 @@ def test_a_face_calibrated_per_cylinder_finds_its_fouled_valve(worn_face, tmp_pa
 def test_cylinder_factors_recover_the_flow_coefficients_strokes_were_made_with(factors, pressures, force):
     """Full strokes made by hand: cylinder c at supply p (its own pressures) fills V = stroke x
     A_in at the flow k_c * sqrt(A_in p - A_out p_out - F), so it flows for V / that flow (rounded
-    to whole 0.5 ms samples). Its factor against the face's is then k_c over the mean of the strokes' k, to
-    the rounding of the samples (< 1e-4 of a stroke of more than 3 s)."""
+    to whole 0.5 ms samples). Its factor against the face's is then k_c over the k one least-squares fit
+    to every stroke makes of them, residuals k/k_s − 1: d/dk Σ (k/k_s − 1)² = 0 gives k = Σ(1/k_s) /
+    Σ(1/k_s²); to the rounding of the samples (< 1e-4 of a stroke of more than 3 s)."""
     from hydrapos.calibration.model import Calibration, FlowModel
     from hydrapos.calibration.strokes import FullStroke, cylinder_factors
 
@@ -259,7 +260,8 @@ def test_cylinder_factors_recover_the_flow_coefficients_strokes_were_made_with(f
     assert set(found) == {(str(c), "DN20", "extend") for c in range(len(factors))}  # no retraction: none made
     for c, f in enumerate(factors):
         own = found[(str(c), "DN20", "extend")]
-        assert own.factor == pytest.approx(f / np.mean(made), rel=1e-4) and own.n_strokes == len(pressures)
+        face = np.sum(1 / np.array(made)) / np.sum(1 / np.array(made) ** 2)
+        assert own.factor == pytest.approx(f / face, rel=1e-4) and own.n_strokes == len(pressures)
 
 
 def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):

@@ -249,8 +249,9 @@ def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float)
     every stroke of a direction (the aged face's full strokes at 8-30 MPa against each circuit's
     steady flow: 96 ms extending, 57 ms retracting, to 0.2 % rms; docs/estimation.md), and a_c is
     the cylinder's. stroke_lag is fitted within each cylinder's
-    strokes (a cylinder's own k does not enter it), stroke_k is exp of the mean a_c (each cylinder
-    once; the strokes of one-cylinder logs are one cylinder's). NaN, NaN unless
+    strokes (a cylinder's own k does not enter it), stroke_k is the mean of the exp(a_c) the face's
+    fit makes of them, Σ exp(−a_c) / Σ exp(−2·a_c) (each cylinder once; the strokes of one-cylinder
+    logs are one cylinder's; :func:`cylinder_factors` says why). NaN, NaN unless
     some cylinder stroked at durations ``SPREAD`` apart."""
     own = [s for s in strokes if s.direction == model.direction]
     if len(own) < 2:
@@ -265,8 +266,8 @@ def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float)
         xc[g] -= x[g].mean()
         yc[g] -= y[g].mean()
     lag = -float(xc @ yc) / float(xc @ xc)
-    level = np.mean([y[g].mean() + lag * x[g].mean() for g in groups])
-    return float(np.exp(level)), lag
+    own_k = np.exp([y[g].mean() + lag * x[g].mean() for g in groups])  # each cylinder's, its window's lag taken out
+    return float(np.sum(1.0 / own_k) / np.sum(own_k ** -2.0)), lag  # the face fit's mean of them (cylinder_factors)
 
 
 def with_stroke_reference(cal: Calibration, strokes: list[FullStroke], stroke: float) -> Calibration:
@@ -359,7 +360,12 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
 
     Per stroke, with the face's F and exponent, k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt
     (V = stroke × A_in, as in :func:`self_calibrate`); a cylinder's factor is the mean of its
-    k_s over the mean of every stroke's (the face's fit has the same strokes behind it). Its
+    k_s over the k the face's fit makes of every stroke. That fit is one k by least squares on the
+    strokes' relative volume errors k/k_s − 1 (the full strokes') or on closures of a stroke's
+    travel each, stroke × (k/k_s − 1) (the closures'): both give Σ(1/k_s) / Σ(1/k_s²), a mean
+    weighted towards the slower cylinders, below the plain mean by about twice the squared
+    spread of the k_s (0.4 % for a spread of 4.5 %, the default face's at seed 8: taken against
+    the plain mean, every cylinder's own k came out that much low, and each long move lagged). Its
     standard error is the pooled scatter of the strokes about their cylinder's mean (over the
     cylinders with two or more) over √(its strokes). Keyed (cylinder, pipe, direction), as
     :attr:`Calibration.cylinders`.
@@ -373,7 +379,7 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
         m = cal.model(pipe, direction)
         # k_s up to V, which every stroke of a direction shares and the ratio cancels
         k = 1.0 / _integrals(own, (m.area_in, m.area_out), m.force, m.exponent)
-        ratio = k / k.mean()
+        ratio = k * np.sum(1.0 / k ** 2) / np.sum(1.0 / k)  # k_s over the face fit's Σ(1/k_s) / Σ(1/k_s²)
         names = sorted({s.cylinder for s in own})
         groups = {c: ratio[[s.cylinder == c for s in own]] for c in names}
         spread = [g - g.mean() for g in groups.values() if len(g) > 1]

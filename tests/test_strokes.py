@@ -264,6 +264,32 @@ def test_cylinder_factors_recover_the_flow_coefficients_strokes_were_made_with(f
         assert own.factor == pytest.approx(f / face, rel=1e-4) and own.n_strokes == len(pressures)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(0.7, 1.4), min_size=2, max_size=6), st.floats(0.0, 20e3))
+def test_the_face_fit_times_each_cylinder_s_factor_is_that_cylinder_s_k(factors, force):
+    """The round trip a face's self-calibration makes: full strokes made by hand (as above) by
+    cylinders of k x factors, every one at the same three pressures; the face's one fit of k and F
+    to all of them (``_fit_direction``), then each cylinder's factor against it. At the true F
+    each stroke's residual k/k_c - 1 is the same at every pressure, so the fit's F is the true
+    one, and its k times a cylinder's factor must be that cylinder's k (to the samples'
+    rounding). Taken against the strokes' plain mean, factors of 0.7-1.4 missed by up to 4 %."""
+    from hydrapos.calibration.model import Calibration, FlowModel
+    from hydrapos.calibration.strokes import FullStroke, _fit_direction, cylinder_factors
+
+    a_in, a_out, volume, k, p_out, dt = 0.0254, 0.0141, 0.0254 * 0.9, 5e-6, 0.2e6, 5e-4
+    strokes = []
+    for c, f in enumerate(factors):
+        for p in (8e6, 16e6, 28e6):
+            n = int(round(volume / (k * f * np.sqrt(a_in * p - a_out * p_out - force)) / dt))
+            strokes.append(FullStroke("hand", "extend", str(c), 0, n, np.full(n, p), np.full(n, p_out), np.full(n, dt), p))
+    k_face, f_face, *_ = _fit_direction(strokes, (a_in, a_out), volume, 10e3)
+    assert f_face == pytest.approx(force, abs=50.0)  # N, against the strokes' rounding to samples
+    cal = Calibration({("DN20", "extend"): FlowModel("DN20", "extend", "orifice", a_in, a_out, k_face, f_face, 0.5)})
+    found = cylinder_factors(strokes, cal, "DN20")
+    for c, f in enumerate(factors):
+        assert k_face * found[(str(c), "DN20", "extend")].factor == pytest.approx(k * f, rel=2e-4)
+
+
 def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
     """Three cylinders whose valves open in 50, 100 and 150 ms (dead time and travel scaled
     together), self-calibrated as a face per cylinder: each valve's delays, read off the

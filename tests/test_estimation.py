@@ -428,26 +428,6 @@ def test_an_extension_from_the_retracted_stop_starts_undrained_whether_or_not_th
         assert o["x"][-1] == pytest.approx(expected, abs=1e-4)
 
 
-def test_a_retraction_from_the_extended_stop_starts_apart_whether_or_not_the_stop_was_seen():
-    """delay_on_retract 80 ms from mid-stroke, delay_on_retract_stop 30 ms from the extended stop;
-    no other delays, 20 MPa throughout (no drop to detect a stop by). Extending 0.13879 m/s and
-    retracting 0.184712 m/s (as above). Extend 1 s from 0.3 m (at once; the first sample has no
-    time step): 0.3 + 0.13879 * 0.9995 = 0.43872 m, mid-stroke, so the retraction 1 s later starts
-    80 ms after its command: 0.43872 - 0.184712 * 0.920. From 0.85 m the estimate runs into the
-    extended stop (clamped at 0.9, no stop detected): the retraction starts as from the stop, after
-    30 ms: 0.9 - 0.184712 * 0.970. Each within one sample's travel (0.09 mm)."""
-    from hydrapos.estimation.estimator import EstimatorSettings
-
-    settings = EstimatorSettings(delay_on=0.0, delay_off=0.0, delay_on_retract=0.080, delay_on_retract_stop=0.030)
-    t = np.arange(0, 8000) * 0.0005
-    cmd = np.select([t < 1.0, t < 2.0, t < 3.0], [1.0, 0.0, -1.0], 0.0)
-    for x0, expected in ((0.3, 0.3 + 0.13879 * 0.9995 - 0.184712 * 0.920), (0.85, 0.9 - 0.184712 * 0.970)):
-        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=x0, settings=settings)
-        o = est.update(t, cmd, np.full(8000, 20e6), np.zeros(8000))
-        assert not (o["flags"] & FLAGS["stop_detected"]).any()
-        assert o["x"][-1] == pytest.approx(expected, abs=1e-4)
-
-
 def test_stop_delays_identified_at_two_loads_follow_the_load(dn20, calibration):
     """Sensor logs of the working cycle at 18 MPa with no load and with 15 kN: the stop delays
     become lines in the load, a load pushing the rod in shortening the extension's run-on and

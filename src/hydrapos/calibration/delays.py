@@ -83,8 +83,9 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
                     # reached by the estimate, that chamber is its dead volume
                     last = cmd[:a][cmd[:a] != 0]
                     own_start = ((a > 0) & at_end) | (not (last.size and last[-1] < 0) or cmd[a - 1] < 0)  # (a reversal)
-                else:  # a retraction from the extended stop, detected or only reached by the estimate
-                    own_start = (a > 0) & at_end
+                else:  # a retraction from the extended stop, where the stop was detected (the valve held on
+                    # against it, filling the rod-less chamber to the supply pressure)
+                    own_start = (a > 0) & at_end & _ended_at_stop(cmd, stopped, a, x0, stroke)
                 good = np.isfinite(window)
                 sq, count = np.where(good, window, 0.0) ** 2 @ np.ones(window.shape[1]), good.sum(axis=1)
                 keep = ~stopped[:, a:b].any(axis=1)  # moves that end on a stop are left out (the stop re-zeros them)
@@ -98,6 +99,18 @@ def _move_errors(logs: list[Log], ext, ret, stroke, pairs, load=0.0, base=None) 
     for sq, _ in out.values():
         sq[wrong] = np.nan
     return out
+
+
+def _ended_at_stop(cmd: np.ndarray, stopped: np.ndarray, a: int, x0: float, stroke: float) -> np.ndarray:
+    """Per column of ``stopped`` (the estimator's stop flags, (N, M)): whether the piston rests at a
+    stop at sample ``a`` as the estimator sees it: the last move before it ended with a detected
+    stop, or there was none and the log starts at a stop."""
+    moving = np.flatnonzero(cmd[:a] != 0)
+    if not moving.size:
+        return np.full(len(stopped), bool(np.nan_to_num(x0) <= 0.0 or x0 >= stroke))
+    last = moving[-1]
+    begin = np.flatnonzero(cmd[:last] != cmd[last])
+    return stopped[:, (begin[-1] + 1 if begin.size else 0):a].any(axis=1)
 
 
 def _hold_pressure(log: Log) -> float:

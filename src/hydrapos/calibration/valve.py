@@ -9,10 +9,7 @@ sensor tells the valve's response (matched, within 4 % over 50-200 ms, 2.2 ms at
 opening and closing time by one factor) until its simulated dip matches the logs', and the
 circuit with that valve is simulated as a bench with a displacement sensor: flow models fitted
 to its full strokes' operating points, and the estimator's delays identified with them on its
-working cycle (:func:`delays.identify_delays`), as on a cylinder with a sensor; the start delays'
-drift with the supply pressure from that cycle at a third below and above the logs' rest pressure
-(on the presets about -1 to -1.8 ms per MPa extending, -1.7 to -3 retracting, from one cycle per
-pressure: the lines scatter that much with the simulation's seed).
+working cycle (:func:`delays.identify_delays`), as on a cylinder with a sensor.
 
 The closures between stops cannot pin the delays themselves: a full stroke fixes its start
 delay only together with k and F (a valley: on the estimation benchmark's field logs the
@@ -51,7 +48,6 @@ BENCH_MPA = (5.0, 12.0, 20.0, 31.0)  # supply pressures [MPa] of the simulated b
 LOAD = 15e3  # N: the simulated cycle's load, for the stop delays' change with it
 PROBE = [Step(0, 1.2), Step(1, 0.6), Step(0, 1.5), Step(-1, 0.6), Step(0, 0.2)]  # two openings from rest
 RESPONSES = (0.6, 1.8)  # per cylinder: the matched valve's times scaled so, the ends of the delays' table
-LINE_SPREAD = 1.0 / 3.0  # the start delays' pressure lines from working cycles at the rest pressure x (1 -/+ this)
 
 
 def with_valve_response(circuit: Circuit, response: float) -> Circuit:
@@ -128,28 +124,16 @@ def rest_pressure(logs: list[Log]) -> float:
 
 def _identified(circuit: Circuit, pipe: str, pressure: float, seed: int) -> dict[str, float]:
     """The estimator's delays of ``circuit`` as a bench with a sensor finds them (the flow models
-    from its full strokes at :data:`BENCH_MPA`, the delays on the working cycle at ``pressure``),
-    and the start delays' pressure lines about ``pressure``, from the cycle without a load at
-    ``pressure`` x (1 -/+ :data:`LINE_SPREAD`) (two logs more than 5 MPa apart:
-    :func:`delays.identify_delays` fits each delay as a line in the supply pressure). The stop
-    delays stay flat: only the starts' lines were measured on the faces (docs/estimation-log.md)."""
+    from its full strokes at :data:`BENCH_MPA`, the delays on the working cycle at ``pressure``)."""
     bench = [Plant(circuit, supply_pressure=p * 1e6, seed=seed + i).run(STROKES)[0].as_log(f"circuit-{p:g}MPa")
              for i, p in enumerate(BENCH_MPA)]
     models = calibrate_points(points_from_logs(bench, circuit, pipe), circuit).calibration
-    stroke = circuit.cylinder.stroke
-
-    def cycle(p, load, i):
-        return Plant(circuit, supply_pressure=p, seed=seed + i).run(
-            [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{p / 1e6:g}MPa")
-
     # the cycle without a load and under one: the stop delays' change with the load
-    found = identify_delays([cycle(pressure, 0.0, 0), cycle(pressure, LOAD, 1)], models, stroke, pipe,
-                            loads=[0.0, LOAD])[0].delays
-    apart = [cycle(pressure * (1.0 + f * LINE_SPREAD), 0.0, i) for i, f in ((0, -1.0), (1, 1.0))]
-    lines = identify_delays(apart, models, stroke, pipe)[0].delays
-    return valve_settings({**found, "delay_slope_on": lines["delay_slope_on"],
-                           "delay_slope_on_retract": lines["delay_slope_on_retract"], "delay_pressure": pressure,
-                           "run_on_hold": run_on_hold(circuit)})
+    cycles = [Plant(circuit, supply_pressure=pressure, seed=seed + i).run(
+        [dataclasses.replace(s, external_force=load) for s in WORKING_CYCLE])[0].as_log(f"circuit-{load / 1e3:g}kN")
+        for i, load in enumerate((0.0, LOAD))]
+    found = identify_delays(cycles, models, circuit.cylinder.stroke, pipe, loads=[0.0, LOAD])[0].delays
+    return valve_settings({**found, "run_on_hold": run_on_hold(circuit)})
 
 
 def valve_settings(delays: dict[str, float]) -> dict[str, float]:
@@ -217,9 +201,6 @@ def with_circuit_delays(calibration: Calibration, logs: list[Log], circuit: Circ
             f"from the circuit: " + ", ".join(f"{k.removeprefix('delay_')} {found[k] * 1e3:.0f} ms" for k in
                                               ("delay_on", "delay_off", "delay_on_undrained", "delay_on_retract",
                                                "delay_off_retract", "delay_on_retract_stop") if k in found)
-            + f", run-on at full speed {found['run_on_hold'] * 1e3:.0f} ms; the starts "
-            + " and ".join(f"{found[k] * 1e9:+.2f} ms per MPa {d}" for k, d in
-                           (("delay_slope_on", "extending"), ("delay_slope_on_retract", "retracting")))
-            + f" about {found['delay_pressure'] / 1e6:.1f} MPa")
+            + f", run-on at full speed {found['run_on_hold'] * 1e3:.0f} ms")
     source = f"{calibration.source}; valve delays from the circuit, its valve matched to the logs' opening ({valve})"
     return dataclasses.replace(calibration, delays={**calibration.delays, **found}, source=source), said, matched

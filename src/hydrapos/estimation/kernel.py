@@ -383,11 +383,9 @@ def _kernel(observer):
                     off_e = max(off_e0 + s_off_e * dp_ref + g_off_e * load_at_rest, 0.0)
                     # a retraction from the extended stop starts apart: the valve held on against the
                     # stop filled the rod-less chamber to the supply pressure, and the check valve
-                    # locked it there. Wherever the estimate stands at the stroke, detected or only run
-                    # into (a valve-off as the piston arrives leaves the chamber nearer its moving
-                    # pressure, but nearer the locked one than a move from mid-stroke's: with the
-                    # start delays' pressure lines, docs/estimation-log.md "Each cylinder's k")
-                    on_r = max((on_rs0 if x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
+                    # locked it there (so only a detected stop: one the estimate ran into may have
+                    # been left as the piston arrived, the chamber at its moving pressure)
+                    on_r = max((on_rs0 if at_stop > 0.0 and x >= stroke else on_r0) + s_on_r * dp_ref, 0.0)
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
                         run_tau = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)

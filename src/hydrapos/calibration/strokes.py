@@ -238,6 +238,12 @@ def _fit_direction(strokes: list[FullStroke], areas, volume: float, force0: floa
     return k, force, sigma[0], sigma[1]
 
 
+def fit_mean(k: np.ndarray) -> float:
+    """The one k a least-squares fit of residuals k/k_i − 1 makes of the k_i (d/dk Σ (k/k_i − 1)² = 0):
+    Σ(1/k_i) / Σ(1/k_i²), the face's fit's mean of its cylinders (:func:`cylinder_factors`)."""
+    return float(np.sum(1.0 / k) / np.sum(1.0 / k ** 2))
+
+
 SPREAD = 0.1  # the least relative spread of 1/T within a cylinder's strokes that tells the window's lag
 
 
@@ -250,8 +256,8 @@ def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float)
     steady flow: 96 ms extending, 57 ms retracting, to 0.2 % rms; docs/estimation.md), and a_c is
     the cylinder's. stroke_lag is fitted within each cylinder's
     strokes (a cylinder's own k does not enter it), stroke_k is the mean of the exp(a_c) the face's
-    fit makes of them, Σ exp(−a_c) / Σ exp(−2·a_c) (each cylinder once; the strokes of one-cylinder
-    logs are one cylinder's; :func:`cylinder_factors` says why). NaN, NaN unless
+    fit makes of them (:func:`fit_mean`, each cylinder once; the strokes of one-cylinder logs are
+    one cylinder's; :func:`cylinder_factors` says why). NaN, NaN unless
     some cylinder stroked at durations ``SPREAD`` apart."""
     own = [s for s in strokes if s.direction == model.direction]
     if len(own) < 2:
@@ -266,8 +272,7 @@ def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float)
         xc[g] -= x[g].mean()
         yc[g] -= y[g].mean()
     lag = -float(xc @ yc) / float(xc @ xc)
-    own_k = np.exp([y[g].mean() + lag * x[g].mean() for g in groups])  # each cylinder's, its window's lag taken out
-    return float(np.sum(1.0 / own_k) / np.sum(own_k ** -2.0)), lag  # the face fit's mean of them (cylinder_factors)
+    return fit_mean(np.exp([y[g].mean() + lag * x[g].mean() for g in groups])), lag  # each cylinder's, its lag taken out
 
 
 def with_stroke_reference(cal: Calibration, strokes: list[FullStroke], stroke: float) -> Calibration:
@@ -379,7 +384,7 @@ def cylinder_factors(strokes: list[FullStroke], cal: Calibration, pipe: str) -> 
         m = cal.model(pipe, direction)
         # k_s up to V, which every stroke of a direction shares and the ratio cancels
         k = 1.0 / _integrals(own, (m.area_in, m.area_out), m.force, m.exponent)
-        ratio = k * np.sum(1.0 / k ** 2) / np.sum(1.0 / k)  # k_s over the face fit's Σ(1/k_s) / Σ(1/k_s²)
+        ratio = k / fit_mean(k)
         names = sorted({s.cylinder for s in own})
         groups = {c: ratio[[s.cylinder == c for s in own]] for c in names}
         spread = [g - g.mean() for g in groups.values() if len(g) > 1]

@@ -290,25 +290,39 @@ def test_the_face_fit_times_each_cylinder_s_factor_is_that_cylinder_s_k(factors,
         assert k_face * found[(str(c), "DN20", "extend")].factor == pytest.approx(k * f, rel=2e-4)
 
 
-def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
-    """Three cylinders whose valves open in 50, 100 and 150 ms (dead time and travel scaled
-    together), self-calibrated as a face per cylinder: each valve's delays, read off the
-    circuit's at its own opening dip, come within 12 ms of those the circuit with that very
-    valve gives (measured: 10.2 ms at most, A's retraction start; the rest within 6), and the
-    slow valve's cylinder, on a run none of it saw at 30 MPa, within 11 mm with them (measured
-    9.8) where the face's delays (its valve matched to the median dip) leave 15.8. Each valve's
-    run-on keeps full speed for its dead time and half its closing (the preset's 20 + 40/2 ms
-    times 1, 2 and 3: 40, 80 and 120 ms), read off at its dip within 10 ms."""
+@pytest.fixture(scope="module")
+def valve_face(dn20):
+    """A face of three cylinders whose valves open in 50, 100 and 150 ms (dead time and travel
+    scaled together): their circuits, the face's logs (``experiments.face``'s schedule at 12 and
+    24 MPa) and its self-calibration per cylinder, with its full strokes."""
     from dataclasses import replace
 
-    from hydrapos.calibration.valve import circuit_delays, with_valve_response
-    from hydrapos.estimation import StrokeEstimator
-    from hydrapos.experiments.face import CAL_RUNS, CALIBRATE, UNSEEN
+    from hydrapos.calibration.valve import with_valve_response
+    from hydrapos.experiments.face import CAL_RUNS, CALIBRATE
 
     circuits = [with_valve_response(dn20, r) for r in (0.05, 0.1, 0.15)]
     logs = [replace(r.as_log(f"face-{p / 1e6:g}MPa", displacement=False), cylinder=c) for p, seed in CAL_RUNS
             for c, r in zip("ABC", Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
-    cal, _ = self_calibrate(logs, dn20, "DN20", per_cylinder=True)
+    return circuits, logs, *self_calibrate(logs, dn20, "DN20", per_cylinder=True)
+
+
+def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(valve_face):
+    """The face of three valves (50, 100, 150 ms), self-calibrated per cylinder: each valve's
+    delays, read off the circuit's at its own opening dip, come within 12 ms of those the
+    circuit with that very valve gives (measured: 10.2 ms at most, A's retraction start; the
+    rest within 6), and on a run none of it saw at 30 MPa the slow valve's cylinder is within 11
+    mm with them (measured 7.6) where the face's delays (its valve matched to the median dip)
+    leave 15 or more, and the fast one's within 8.5 mm (7.0; 10.0 with the factors of its full
+    strokes alone, before they were refitted on its closures). Each valve's run-on keeps full
+    speed for its dead time and half its closing (the preset's 20 + 40/2 ms times 1, 2 and 3: 40,
+    80 and 120 ms), read off at its dip within 10 ms."""
+    from dataclasses import replace
+
+    from hydrapos.calibration.valve import circuit_delays
+    from hydrapos.estimation import StrokeEstimator
+    from hydrapos.experiments.face import UNSEEN
+
+    circuits, _, cal, _ = valve_face
     assert list(cal.cylinder_valves) == list("ABC")
     for c, circuit in zip("ABC", circuits):
         truth = circuit_delays([], circuit, "DN20")[0]
@@ -316,14 +330,57 @@ def test_a_face_calibrated_per_cylinder_finds_each_valve_s_delays(dn20):
             assert abs(cal.cylinder_valves[c][k] - truth[k]) <= 12e-3, (c, k)
     for c, hold in zip("ABC", (0.040, 0.080, 0.120)):
         assert cal.cylinder_valves[c]["run_on_hold"] == pytest.approx(hold, abs=10e-3), c
-    r = Plant(circuits[2], supply_pressure=30e6, seed=13).run(UNSEEN)[0]
-    log = r.as_log("unseen", displacement=False)
-    errors = []
-    for calibration in (cal, replace(cal, cylinder_valves={})):
-        est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", cylinders=["C"])
+
+    def worst(j, calibration):
+        r = Plant(circuits[j], supply_pressure=30e6, seed=13).run(UNSEEN)[0]
+        log = r.as_log("unseen", displacement=False)
+        est = StrokeEstimator.from_calibration(calibration, 0.9, pipe="DN20", cylinders=["ABC"[j]])
         x = est.update(log.time, log.valve_cmd, log.channels["p_in"], log.channels["p_out"])["x"]
-        errors.append(np.max(np.abs(x - r.true["x"])))
+        return np.max(np.abs(x - r.true["x"]))
+
+    errors = [worst(2, cal), worst(2, replace(cal, cylinder_valves={}))]
     assert errors[0] <= 11e-3 and errors[1] > errors[0] + 4e-3, errors
+    assert worst(0, cal) <= 8.5e-3
+
+
+def test_a_learner_reads_each_cylinder_against_its_own_full_strokes(valve_face, tmp_path):
+    """From the face's calibration per cylinder (through its TOML file), a day of work at 18 MPa
+    after B's valve fouled by 10 % (its ports' k × 0.9): each learnt factor over the calibrated
+    one is the steady model's flow ratio of the circuit now to then (Eqs. 1-14: B 0.9535
+    extending, 0.9541 retracting; A and C 1), within 0.4 % (measured: 0.2 % at most). Read
+    against the face's full-stroke reference instead of each cylinder's own strokes (a
+    calibration without the readings), the slow valve's factor comes out 0.5 % or more low
+    (measured 0.8 %): its strokes' window runs longer than the face's lag says, which its
+    closures' k has taken out."""
+    from dataclasses import replace
+
+    from hydrapos.calibration.learning import StrokeLearner
+    from hydrapos.calibration.model import Calibration
+    from hydrapos.experiments.face import CALIBRATE
+
+    circuits, _, cal, _ = valve_face
+    cal.save(tmp_path / "cal.toml")
+    cal = Calibration.load(tmp_path / "cal.toml")
+    assert all(own.stroke_k > 0 for own in cal.cylinders.values())
+    fouled = [circuits[0], replace(circuits[1], valve=replace(circuits[1].valve, k=circuits[1].valve.k * 0.9)),
+              circuits[2]]
+    work = [replace(r.as_log("work", displacement=False), cylinder=c)
+            for c, r in zip("ABC", Plant(fouled, supply_pressure=18e6, seed=5).run(CALIBRATE))]
+
+    def learnt(calibration):
+        learner = StrokeLearner(calibration, "DN20", list("ABC"), 0.9, 2000.0, at_stop=-1)
+        for lg in work:
+            learner.update(lg.time, lg.valve_cmd, lg.channels["p_in"], lg.channels["p_out"], cylinders=[lg.cylinder])
+        assert learner.count["extend"].tolist() == [2, 2, 2] and learner.count["retract"].tolist() == [1, 1, 1]
+        return {key: f.factor / cal.cylinders[key].factor for key, f in learner.factors().items()}
+
+    own = learnt(cal)
+    for d in ("extend", "retract"):
+        truth = float(solve(fouled[1], d, 18e6, 0.05e6).flow / solve(circuits[1], d, 18e6, 0.05e6).flow)
+        for c, expected in zip("ABC", (1.0, truth, 1.0)):
+            assert own[(c, "DN20", d)] == pytest.approx(expected, rel=0.004), (c, d)
+    against_face = learnt(replace(cal, cylinders={k: replace(v, stroke_k=None) for k, v in cal.cylinders.items()}))
+    assert against_face[("C", "DN20", "extend")] < 0.995
 
 
 def test_the_cylinders_that_stand_out_from_the_face_are_named():

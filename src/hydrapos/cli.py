@@ -427,7 +427,7 @@ def calibrate_logs(logs, output, pipe, self_cal, delays_from, per_cylinder, repo
             from hydrapos.calibration.strokes import (STAND_OUT, describe_factors, factor_rows, per_cylinder_calibration,
                                                      standing_out, write_factor_report)
 
-            cal = per_cylinder_calibration(cal, strokes, data, pipe, matched)
+            cal = per_cylinder_calibration(cal, strokes, data, pipe, matched, circuit.cylinder.stroke)
             rows = factor_rows(cal.cylinders, [lg.cylinder for lg in data], cal.cylinder_valves if matched else None)
             echo(describe_factors(rows))
             odd = standing_out(rows)

@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from hydrapos.calibration.model import Calibration, CalibrationError, FlowModel
+from hydrapos.calibration.model import Calibration, CalibrationError, CylinderK, FlowModel
 from hydrapos.calibration.strokes import _hold_level, _moves, hold_levels, settled
 from hydrapos.calibration.supply import fit_supply_points
 from hydrapos.estimation.estimator import FLAGS, EstimatorSettings, StrokeEstimator
@@ -164,14 +164,16 @@ def find_closures(logs: list[Log], calibration: Calibration, stroke: float, pipe
 
 
 def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
-                 pipe: str | None = None, keep_delays: bool = False) -> tuple[Calibration, ClosureFit]:
+                 pipe: str | None = None, keep_delays: bool = False,
+                 fit_force: bool = True) -> tuple[Calibration, ClosureFit]:
     """The calibration with k, F, delay_on (and delay_off where there are partial moves) per
     direction refitted on the closures of ``logs``; no displacement sensor needed. Starts from
     ``calibration`` (the full strokes' fit of :func:`strokes.self_calibrate`), whose stop
     detection finds the closures. ``keep_delays``: the calibration's delays (with their drift
     with pressure and load) are kept and only k and F fitted — delays identified on a cylinder
     with a displacement sensor and the same valve and hoses, which the closures alone cannot
-    pin down (delay_on, module docstring)."""
+    pin down (delay_on, module docstring). Without ``fit_force`` F stays as given too (k alone:
+    one cylinder of a face, whose two pressures' closures are too few for its own F)."""
     closures = find_closures(logs, calibration, stroke, pipe)
     if not closures:
         raise CalibrationError("no stretch from one detected stop to the next in the logs: closures need "
@@ -215,7 +217,7 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     # delay_on stays as given (the closures fix only their sum: a valley along delay_on + L)
     unmeasured = any(m.final and not np.isfinite(m.lag) for c in closures for m in c.moves)
     partial = ["extend" in with_partial, "retract" in with_partial]
-    free = np.array([True] * 4 + [not unmeasured and not keep_delays] * 2
+    free = np.array([True] * 2 + [fit_force] * 2 + [not unmeasured and not keep_delays] * 2
                     + [f and not keep_delays for f in partial] + [unmeasured])
     shifts = {m: (0.0, 0.0) for c in closures for m in c.moves}
     holds = {m: _hold_level(logs[m.log], int(np.searchsorted(logs[m.log].time, m.start))) for m in shifts}
@@ -296,6 +298,37 @@ def fit_closures(logs: list[Log], calibration: Calibration, stroke: float,
     fitted = {d: new_models[(m.pipe, d)] for d, m in models.items()}
     return cal, ClosureFit(closures, fitted, p["on"], p["off"], measured, lag if unmeasured else np.nan,
                            _rms(before), _rms(fit.fun), float(np.max(np.abs(fit.fun))))
+
+
+def cylinder_closure_factors(logs: list[Log], calibration: Calibration, stroke: float,
+                             pipe: str) -> dict[tuple[str, str, str], CylinderK]:
+    """Each cylinder's factor (:attr:`Calibration.cylinders`, from its full strokes) refitted on
+    the closures of its own logs (a face's: ``cylinder`` set), k alone per direction, with what
+    its estimator integrates with: its k, its valve's delays (:meth:`Calibration.of_cylinder`), the
+    face's F. The full strokes' factors come from each stroke's own window, which runs long by
+    more for a slower valve (its drop rises later), so a slow valve's factor came out low against
+    what its estimate integrates (seed 2026's face: the × 2.57 valve 1.2 % extending); its
+    closures, from the detected stop to the next, are the estimator's own sums. A cylinder whose
+    logs close no stretch of both directions keeps its strokes' factor. A refitted factor's
+    standard error is the closures' (the strokes' where they cannot judge it)."""
+    out = dict(calibration.cylinders)
+    for c in dict.fromkeys(lg.cylinder for lg in logs):
+        own = calibration.of_cylinder(c)
+        try:
+            fitted = fit_closures([lg for lg in logs if lg.cylinder == c], own, stroke, pipe, keep_delays=True,
+                                  fit_force=False)[0]
+        except CalibrationError:
+            continue
+        for d in DIRECTIONS:
+            was = out.get((c, pipe, d))
+            if was is None:
+                continue
+            before, after = own.model(pipe, d), fitted.model(pipe, d)
+            ratio = after.k / before.k
+            face_k = calibration.model(pipe, d).k
+            sigma = after.k_sigma / face_k if np.isfinite(after.k_sigma) and after.k_sigma > 0 else was.sigma * ratio
+            out[(c, pipe, d)] = replace(was, factor=was.factor * ratio, sigma=float(sigma))
+    return out
 
 
 def _start_groups(closures: list[Closure]) -> dict[Move, str]:

@@ -20,7 +20,11 @@ that out where the calibration knows the lag. The factor against the face's k is
 
 - where the calibration says what a full stroke reads (``FlowModel.stroke_k``, ``stroke_lag``:
   self-calibration from full strokes at two durations or more): exp(mean − ln stroke_k), so a
-  change every valve shares (the emulsion's, wear alike) shows too;
+  change every valve shares (the emulsion's, wear alike) shows too; and where it says what the
+  cylinder's own strokes read (``CylinderK.stroke_k``: its k refitted on its closures, a face
+  calibrated per cylinder), f₀·exp(mean − ln stroke_k_c), its calibrated factor f₀ times the
+  change since: a slower valve's window runs longer than the face's lag says, which its
+  closures' k has taken out and a reading against the face's reference would put back;
 - else against the face: exp(mean − ref), ref = the median over the cylinders learnt of
   (mean − ln f₀), f₀ a cylinder's factor in the calibration it started from (1 where it had
   none): what the face shares moves the reference with it and stays the face calibration's to
@@ -247,6 +251,10 @@ class StrokeLearner:
         self.volume = {d: stroke * m.area_in for d, m in self.models.items()}
         self.prior = {d: np.array([calibration.model(pipe, d, c).k / m.k for c in self.names])
                       for d, m in self.models.items()}
+        # what each cylinder's own strokes read at calibration (NaN: the face's reference, or none)
+        own = {d: [calibration.cylinders.get((c, self.pipe, d)) for c in self.names] for d in self.models}
+        self.reading = {d: np.array([np.nan if o is None or o.stroke_k is None else o.stroke_k for o in own[d]])
+                        for d in self.models}
         self._models = np.array([[m.area_in, m.area_out, m.force, m.exponent] for m in self.models.values()])
         self.state = np.zeros((n, N_STATE))
         self.state[:, T_PREV] = np.nan
@@ -352,16 +360,21 @@ class StrokeLearner:
                 continue
             m = self.models[d]
             if np.isfinite(m.stroke_k) and np.isfinite(m.stroke_lag):
-                ref = float(np.log(m.stroke_k))
+                # each cylinder against its own reading where it has one, else the face's
+                own = np.isfinite(self.reading[d])
+                ref = np.where(own, np.log(np.where(own, self.reading[d], 1.0)) - np.log(self.prior[d]), np.log(m.stroke_k))
             else:
-                ref = float(np.median(self.mean[d][learnt] - np.log(self.prior[d][learnt])))
+                ref = np.full(len(self.names), np.median(self.mean[d][learnt] - np.log(self.prior[d][learnt])))
             n_eff = np.minimum(self.count[d], self.memory)
             spread = learnt & (n_eff > 1)
             # the strokes' scatter about their cylinders' means, pooled (one stroke judges none)
             scatter = float(np.sqrt(np.mean(self.var[d][spread] * n_eff[spread] / (n_eff[spread] - 1)))) if spread.any() else np.nan
             for j in np.flatnonzero(learnt):
-                f = float(np.exp(self.mean[d][j] - ref))
-                out[(self.names[j], self.pipe, d)] = CylinderK(f, float(f * scatter / np.sqrt(n_eff[j])), int(self.count[d][j]))
+                f = float(np.exp(self.mean[d][j] - ref[j]))
+                # and what its strokes read now, the reading the next learner starts from
+                reading = float(np.exp(self.mean[d][j])) if np.isfinite(m.stroke_lag) else None
+                out[(self.names[j], self.pipe, d)] = CylinderK(f, float(f * scatter / np.sqrt(n_eff[j])), int(self.count[d][j]),
+                                                               reading)
         return out
 
     def k(self, cylinders=None) -> tuple[np.ndarray, np.ndarray]:

@@ -76,13 +76,18 @@ class FlowModel:
 
 @dataclass(frozen=True)
 class CylinderK:
-    """One cylinder's flow coefficient against its face's, from its own full strokes
-    (:func:`calibration.strokes.cylinder_factors`): its model is the face's with k times
-    ``factor``."""
+    """One cylinder's flow coefficient against its face's: its model is the face's with k times
+    ``factor``, from its own full strokes (:func:`calibration.strokes.cylinder_factors`) and, where
+    its logs close between stops, refitted on those closures with its own valve's delays
+    (:func:`calibration.closure.cylinder_closure_factors`)."""
 
     factor: float
     sigma: float  # standard error; nan where nothing judges it (one stroke, no other cylinder with two)
     n_strokes: int
+    #: what its own full strokes read at calibration, as ``FlowModel.stroke_k`` (each stroke's window
+    #: lag taken out; :func:`calibration.strokes.stroke_levels`): the learner reads the cylinder's
+    #: changes against it (``calibration.learning``); None where the calibration could not say
+    stroke_k: float | None = None  # m³/s per N^n
 
 
 @dataclass
@@ -124,6 +129,14 @@ class Calibration:
         sigma = np.hypot(model.k_sigma * own.factor, model.k * np.nan_to_num(own.sigma))
         return replace(model, k=model.k * own.factor, k_sigma=float(sigma))
 
+    def of_cylinder(self, cylinder: str) -> "Calibration":
+        """What one cylinder of a face is estimated with: every model with that cylinder's k
+        (:meth:`model`), its valve's delays in place of the face's where it has them
+        (:attr:`cylinder_valves`), and no rows per cylinder."""
+        valve = {k: v for k, v in self.cylinder_valves.get(cylinder, {}).items() if k != "opening_dip"}
+        return replace(self, models={(p, d): self.model(p, d, cylinder) for p, d in self.models},
+                       delays={**self.delays, **valve}, cylinders={}, cylinder_valves={})
+
     def save(self, path: str | Path) -> None:
         rows = []
         for m in self.models.values():
@@ -146,7 +159,8 @@ class Calibration:
             doc["supply"] = self.supply.to_table()
         if self.cylinders:
             doc["cylinder"] = [{"cylinder": c, "pipe": p, "direction": d, "k_factor": own.factor,
-                                "k_factor_sigma": own.sigma, "n_strokes": own.n_strokes}
+                                "k_factor_sigma": own.sigma, "n_strokes": own.n_strokes,
+                                **({"stroke_k_si": own.stroke_k} if own.stroke_k is not None else {})}
                                for (c, p, d), own in self.cylinders.items()]
         if self.cylinder_valves:
             doc["cylinder_valve"] = [{"cylinder": c, "opening_dip_ms": v["opening_dip"] * 1e3,
@@ -196,7 +210,8 @@ class Calibration:
         for i, row in enumerate(doc.get("cylinder", []), start=1):
             try:
                 key = (str(row["cylinder"]), str(row["pipe"]), str(row["direction"]))
-                own = CylinderK(float(row["k_factor"]), float(row.get("k_factor_sigma", "nan")), int(row.get("n_strokes", 0)))
+                own = CylinderK(float(row["k_factor"]), float(row.get("k_factor_sigma", "nan")), int(row.get("n_strokes", 0)),
+                                float(row["stroke_k_si"]) if "stroke_k_si" in row else None)
             except KeyError as e:
                 raise CalibrationError(f"{path}: cylinder[{i}]: missing field {e.args[0]!r}") from None
             except (TypeError, ValueError) as e:
@@ -205,6 +220,8 @@ class Calibration:
                 raise CalibrationError(f"{path}: cylinder[{i}]: no {key[2]} model for pipe {key[1]!r} to scale")
             if not 0.0 < own.factor < 10.0:
                 raise CalibrationError(f"{path}: cylinder[{i}]: k_factor {own.factor:g} out of range (0, 10)")
+            if own.stroke_k is not None and not 0.0 < own.stroke_k < np.inf:
+                raise CalibrationError(f"{path}: cylinder[{i}]: stroke_k_si {own.stroke_k:g}: must be positive")
             cylinders[key] = own
         valves = {}
         for i, row in enumerate(doc.get("cylinder_valve", []), start=1):

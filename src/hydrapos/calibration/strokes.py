@@ -247,32 +247,40 @@ def fit_mean(k: np.ndarray) -> float:
 SPREAD = 0.1  # the least relative spread of 1/T within a cylinder's strokes that tells the window's lag
 
 
-def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float) -> tuple[float, float]:
-    """(stroke_k, stroke_lag) of ``model``'s direction from ``strokes``: what a full stroke of a
-    cylinder with the model's k reads (:attr:`FlowModel.stroke_k`). Each stroke's
-    k_s = V / ∫ max(A_in·p_in − A_out·p_out − F, 0)^n dt (V = ``volume``) over its window of
-    duration T; assumed, ln k_s = a_c − stroke_lag/T: the window runs long by a lag the same for
-    every stroke of a direction (the aged face's full strokes at 8-30 MPa against each circuit's
-    steady flow: 96 ms extending, 57 ms retracting, to 0.2 % rms; docs/estimation.md), and a_c is
-    the cylinder's. stroke_lag is fitted within each cylinder's
-    strokes (a cylinder's own k does not enter it), stroke_k is the mean of the exp(a_c) the face's
-    fit makes of them (:func:`fit_mean`, each cylinder once; the strokes of one-cylinder logs are
-    one cylinder's; :func:`cylinder_factors` says why). NaN, NaN unless
-    some cylinder stroked at durations ``SPREAD`` apart."""
+def stroke_levels(strokes: list[FullStroke], model: FlowModel, volume: float) -> tuple[dict, float]:
+    """What each cylinder's full strokes read in ``model``'s direction, and the strokes' window
+    lag: ({cylinder: exp(a_c)}, stroke_lag). Each stroke's k_s = V / ∫ max(A_in·p_in − A_out·p_out
+    − F, 0)^n dt (V = ``volume``) over its window of duration T; assumed, ln k_s = a_c −
+    stroke_lag/T: the window runs long by a lag the same for every stroke of a direction (the aged
+    face's full strokes at 8-30 MPa against each circuit's steady flow: 96 ms extending, 57 ms
+    retracting, to 0.2 % rms; docs/estimation.md), and a_c is the cylinder's. stroke_lag is fitted
+    within each cylinder's strokes (a cylinder's own k does not enter it); the strokes of
+    one-cylinder logs are one cylinder's (key None). ({}, NaN) unless some cylinder stroked at
+    durations ``SPREAD`` apart."""
     own = [s for s in strokes if s.direction == model.direction]
     if len(own) < 2:
-        return np.nan, np.nan
+        return {}, np.nan
     y = np.log(volume * _integrals(own, (model.area_in, model.area_out), model.force, model.exponent) ** -1.0)
     x = np.array([1.0 / float(np.sum(s.dt)) for s in own])
-    groups = [np.array([s.cylinder == c for s in own]) for c in dict.fromkeys(s.cylinder for s in own)]
+    names = list(dict.fromkeys(s.cylinder for s in own))
+    groups = [np.array([s.cylinder == c for s in own]) for c in names]
     if not any(np.ptp(x[g]) >= SPREAD * x[g].mean() for g in groups):
-        return np.nan, np.nan
+        return {}, np.nan
     xc, yc = x.copy(), y.copy()
     for g in groups:
         xc[g] -= x[g].mean()
         yc[g] -= y[g].mean()
     lag = -float(xc @ yc) / float(xc @ xc)
-    return fit_mean(np.exp([y[g].mean() + lag * x[g].mean() for g in groups])), lag  # each cylinder's, its lag taken out
+    return {c: float(np.exp(y[g].mean() + lag * x[g].mean())) for c, g in zip(names, groups)}, lag
+
+
+def stroke_reference(strokes: list[FullStroke], model: FlowModel, volume: float) -> tuple[float, float]:
+    """(stroke_k, stroke_lag) of ``model``'s direction from ``strokes``: what a full stroke of a
+    cylinder with the model's k reads (:attr:`FlowModel.stroke_k`): the mean of the cylinders'
+    levels (:func:`stroke_levels`) the face's fit makes of them (:func:`fit_mean`, each cylinder
+    once; :func:`cylinder_factors` says why). NaN, NaN where the strokes cannot say."""
+    levels, lag = stroke_levels(strokes, model, volume)
+    return (fit_mean(np.array(list(levels.values()))), lag) if levels else (np.nan, np.nan)
 
 
 def with_stroke_reference(cal: Calibration, strokes: list[FullStroke], stroke: float) -> Calibration:
@@ -333,22 +341,32 @@ def self_calibrate(logs: list[Log], circuit: Circuit, pipe: str, prior: Calibrat
             pass  # no closure with both directions: the full strokes' fit stands
     cal = with_stroke_reference(cal, strokes, cyl.stroke)
     if per_cylinder:
-        cal = per_cylinder_calibration(cal, strokes, logs, pipe, matched)
+        cal = per_cylinder_calibration(cal, strokes, logs, pipe, matched, cyl.stroke)
     return cal, strokes
 
 
 def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: list[Log], pipe: str,
-                             matched: Circuit | None) -> Calibration:
+                             matched: Circuit | None, stroke: float) -> Calibration:
     """``cal`` (a face's) with each cylinder's k from its full strokes, and with ``matched`` (the
     circuit with its valve matched to the logs' opening dips, whose delays ``cal`` has) each
     cylinder's valve delays from its own dips; without it (a sensor cylinder's delays kept) the
-    delays stay the face's."""
-    cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
-    if matched is None:
-        return cal
-    from hydrapos.calibration.valve import cylinder_delays, valve_settings
+    delays stay the face's. Then, with its delays, each cylinder's k refitted on its own closures
+    (:func:`closure.cylinder_closure_factors`), and what its full strokes read kept beside it
+    (:attr:`CylinderK.stroke_k`, for the learner)."""
+    from hydrapos.calibration.closure import cylinder_closure_factors
 
-    return replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, valve_settings(cal.delays)))
+    cal = replace(cal, cylinders=cylinder_factors(strokes, cal, pipe))
+    if matched is not None:
+        from hydrapos.calibration.valve import cylinder_delays, valve_settings
+
+        cal = replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, valve_settings(cal.delays)))
+    factors = cylinder_closure_factors(logs, cal, stroke, pipe)
+    for (p, d), m in cal.models.items():
+        levels, _ = stroke_levels(strokes, m, stroke * m.area_in)
+        for c, level in levels.items():
+            if (c, p, d) in factors:
+                factors[(c, p, d)] = replace(factors[(c, p, d)], stroke_k=level)
+    return replace(cal, cylinders=factors)
 
 
 def need_cylinders(unnamed: list[str]) -> None:

@@ -16,8 +16,8 @@ saw (9, 18, 30 MPa, other seeds, partial moves between full ones). Prints:
 - each cylinder's k found against the face's, beside the truth: the steady model's flow of that
   cylinder's circuit over the preset's (Eqs. 1-14), both over their face means;
 - over the cylinders, the median, 95th percentile and worst of each cylinder's worst stroke error
-  at 5-10 MPa (the 9 MPa run) and 10-31.5 MPa (18 and 30), for the face's one k and F and for
-  each cylinder's own k;
+  at 5-10 MPa (the 9 MPa run) and 10-31.5 MPa (18 and 30), for the face's one k and F, for
+  each cylinder's own k with the face's valve delays, and with its own valve's;
 - in closed loop (``--no-control`` leaves it out), every cylinder of the face moved once
   extending (200 -> 700 mm) and once retracting (700 -> 250 mm) at 9, 18 and 30 MPa after a 1 s
   rest: the final position error's median, 95th percentile and worst over those moves per band,
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrapos.calibration.strokes import self_calibrate
+from hydrapos.calibration.strokes import per_cylinder_calibration, self_calibrate
 from hydrapos.control.compare import REFERENCE_MPA
 from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
@@ -87,7 +87,10 @@ def main(argv=None):
     ranges = ", ".join(f"{k} x {v.min():.2f}-{v.max():.2f}" for k, v in draws.items())
     print(f"{args.cylinders} cylinders ({ranges}; seed {args.seed}); calibration logs simulated in {t_sim:.1f} s, "
           f"self-calibrated per cylinder in {t_cal:.1f} s ({len(strokes)} full strokes)")
-    calibrations = {"face": replace(cal, cylinders={}, cylinder_valves={}), "own k": replace(cal, cylinder_valves={}),
+    face = replace(cal, cylinders={}, cylinder_valves={})
+    # each cylinder's own k with the face's delays, its factor refitted on its closures with them (as
+    # a face whose delays come from a sensor cylinder is calibrated)
+    calibrations = {"face": face, "own k": per_cylinder_calibration(face, strokes, logs, "DN20", None, base.cylinder.stroke),
                     "own k and valve": cal}
 
     figures = {"cylinders": args.cylinders, "seed": args.seed, "factors": {}}

@@ -433,15 +433,18 @@ def test_a_calibration_s_bad_cylinder_row_is_named(tmp_path, dn20, runs):
     cal, _ = self_calibrate([_log(r, False) for r in runs], dn20, "DN20", closures=False)
     valves = {"A": {"opening_dip": 0.0367, "delay_on": 0.091, "delay_off_retract": 0.047, "delay_load_off": -1e-6,
                     "run_on_hold": 0.062}}
-    replace(cal, cylinders={("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}, cylinder_valves=valves).save(tmp_path / "ok.toml")
+    rows = {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2, 7.1e-6), ("A", "DN20", "retract"): CylinderK(0.97, 0.01, 1)}
+    replace(cal, cylinders=rows, cylinder_valves=valves).save(tmp_path / "ok.toml")
     back = Calibration.load(tmp_path / "ok.toml")
-    assert back.cylinders == {("A", "DN20", "extend"): CylinderK(0.95, 0.01, 2)}
+    assert back.cylinders == rows
     assert back.cylinder_valves.keys() == valves.keys() and back.cylinder_valves["A"] == pytest.approx(valves["A"])
     text = (tmp_path / "ok.toml").read_text()
     for old, new, says in (("k_factor = 0.95", "k_factor = -1.0", "cylinder[1]: k_factor -1 out of range"),
                            ('pipe = "DN20"\ndirection = "extend"\nk_factor', 'pipe = "DN10"\ndirection = "extend"\nk_factor',
                             "cylinder[1]: no extend model for pipe 'DN10'"),
                            ("k_factor = 0.95", "", "cylinder[1]: missing field 'k_factor'"),
+                           ("stroke_k_si = 7.1e-06", "stroke_k_si = 0.0", "cylinder[1]: stroke_k_si 0: must be positive"),
+                           ("stroke_k_si = 7.1e-06", 'stroke_k_si = "x"', "cylinder[1]: could not convert string to float"),
                            ("opening_dip_ms = 36.7", "", "cylinder_valve[1]: missing field 'opening_dip_ms'"),
                            ("delay_on_ms = 91.0", "delay_on_ms = -5.0", "cylinder_valve[1]: delay_on_ms = -5: must be >= 0"),
                            ("run_on_hold_ms = 62.0", "run_on_hold_ms = -1.0", "cylinder_valve[1]: run_on_hold_ms = -1: must be >= 0"),

@@ -50,7 +50,7 @@ from hydrapos.control.controllers import PressureBased, TimeBased
 from hydrapos.control.loop import run_moves
 from hydrapos.experiments.face import (CYLINDERS, SEED, UNSEEN_RUNS, WORK, aged_face, aged_further, band_quantiles,
                                       calibration_logs, flow_ratios, learn_at_work, move_labels, unseen_errors,
-                                      unseen_moves)
+                                      unseen_moves, unseen_runs)
 from hydrapos.experiments.face import names as cylinder_names
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
@@ -109,11 +109,13 @@ def main(argv=None):
           f"{1e3 * np.nanmin(dips):.1f}-{1e3 * np.nanmax(dips):.1f} ms, a line in the response within "
           f"{1e3 * np.nanmax(np.abs(np.polyval(fit, response) - dips)):.1f} ms")
 
-    worst = unseen_errors(circuits, calibrations, base.cylinder.stroke)
+    runs = list(unseen_runs(circuits)) if args.by_move else None  # simulated once for both
+    worst = unseen_errors(circuits, calibrations, base.cylinder.stroke, runs)
     print("  each cylinder's worst stroke error on the unseen runs (mm), over the cylinders: median / p95 / worst")
     figures["errors_mm"] = print_bands(worst, 16)
     if args.by_move:
-        figures["by_move_mm"] = print_by_move(unseen_moves(circuits, cal, base.cylinder.stroke))
+        figures["by_move_mm"] = print_by_move(unseen_moves(circuits, cal, base.cylinder.stroke, runs))
+        runs = None
     figures["in_service"] = in_service(base, circuits, names, cal, args.seed, control=not args.no_control)
     per = worst["own k and valve"].max(axis=0)
     j = int(np.argmax(per))

@@ -78,12 +78,20 @@ def calibration_logs(circuits: list[Circuit]) -> list[Log]:
             for p, seed in CAL_RUNS for c, r in zip(names(len(circuits)), Plant(circuits, supply_pressure=p, seed=seed).run(CALIBRATE))]
 
 
-def _unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float):
-    """The runs none of the calibration saw (``UNSEEN_RUNS``), each cylinder estimated with its own
-    from each calibration: (run index, cylinder index, label, the log, the error trace [mm])."""
+def unseen_runs(circuits: list[Circuit]):
+    """The runs none of the calibration saw (``UNSEEN_RUNS``), simulated one after another: per run
+    the face's results, one per cylinder."""
+    for p, seed in UNSEEN_RUNS:
+        yield Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN)
+
+
+def _unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float, runs=None):
+    """The runs none of the calibration saw (``UNSEEN_RUNS``; ``runs``: their results, simulated
+    already, else simulated here one at a time), each cylinder estimated with its own from each
+    calibration: (run index, cylinder index, label, the log, the error trace [mm])."""
     cylinders = names(len(circuits))
-    for i, (p, seed) in enumerate(UNSEEN_RUNS):
-        for j, (c, r) in enumerate(zip(cylinders, Plant(circuits, supply_pressure=p, seed=seed).run(UNSEEN))):
+    for i, results in enumerate(unseen_runs(circuits) if runs is None else runs):
+        for j, (c, r) in enumerate(zip(cylinders, results)):
             log = r.as_log("unseen", displacement=False)
             for label, calibration in calibrations.items():
                 est = StrokeEstimator.from_calibration(calibration, stroke, pipe="DN20", cylinders=[c])
@@ -91,11 +99,13 @@ def _unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration]
                 yield i, j, label, log, 1e3 * (x - r.true["x"])
 
 
-def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float) -> dict[str, np.ndarray]:
-    """Each cylinder's worst stroke error [mm] on the runs it never saw (``UNSEEN_RUNS``), as
-    (runs, cylinders), per calibration (each cylinder estimated with its own from it)."""
+def unseen_errors(circuits: list[Circuit], calibrations: dict[str, Calibration], stroke: float,
+                  runs=None) -> dict[str, np.ndarray]:
+    """Each cylinder's worst stroke error [mm] on the runs it never saw (``UNSEEN_RUNS``, or their
+    results ``runs`` of :func:`unseen_runs`), as (runs, cylinders), per calibration (each cylinder
+    estimated with its own from it)."""
     worst = {label: np.zeros((len(UNSEEN_RUNS), len(circuits))) for label in calibrations}
-    for i, j, label, _, err in _unseen_errors(circuits, calibrations, stroke):
+    for i, j, label, _, err in _unseen_errors(circuits, calibrations, stroke, runs):
         worst[label][i, j] = np.max(np.abs(err))
     return worst
 
@@ -120,12 +130,12 @@ def move_split(err: np.ndarray, time: np.ndarray, cmd: np.ndarray, start: float 
     return np.array(rows).reshape(-1, 3)
 
 
-def unseen_moves(circuits: list[Circuit], calibration: Calibration, stroke: float) -> np.ndarray:
-    """Each cylinder's error [mm] on the runs it never saw (``UNSEEN_RUNS``) split by move
-    (:func:`move_split`), each cylinder estimated with its own from ``calibration``: (runs,
-    cylinders, moves, 3)."""
+def unseen_moves(circuits: list[Circuit], calibration: Calibration, stroke: float, runs=None) -> np.ndarray:
+    """Each cylinder's error [mm] on the runs it never saw (``UNSEEN_RUNS``, or their results
+    ``runs``) split by move (:func:`move_split`), each cylinder estimated with its own from
+    ``calibration``: (runs, cylinders, moves, 3)."""
     split = [move_split(err, log.time, log.valve_cmd)
-             for *_, log, err in _unseen_errors(circuits, {"": calibration}, stroke)]
+             for *_, log, err in _unseen_errors(circuits, {"": calibration}, stroke, runs)]
     return np.array(split).reshape(len(UNSEEN_RUNS), len(circuits), *split[0].shape)
 
 

@@ -3,6 +3,7 @@ the full strokes' reference it reads them against (strokes.stroke_reference)."""
 
 import re
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from hydrapos.calibration.strokes import FullStroke, _integrals, full_strokes, s
 from hydrapos.cli import main
 from hydrapos.estimation import StrokeEstimator
 from hydrapos.errors import HydraposError
+from hydrapos.io.tables import Log
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
 
@@ -76,6 +78,40 @@ def test_the_learner_finds_the_strokes_full_strokes_finds_in_any_chunks(face, dn
     assert len(found) == len(sorted(expected)) == 12
     for f, e in zip(found, sorted(expected)):
         assert f[:2] == e[:2] and f[2] == pytest.approx(e[2], rel=1e-12) and f[3] == pytest.approx(e[3], abs=1e-9)
+
+
+def test_a_start_s_first_sample_of_noise_is_not_the_flow_s_start(face):
+    """A hand-made log at 2 kHz without noise: 1 s at rest at 20 MPa, then an extension and a
+    retraction from stop to stop, each with 1 s of rest before, whose supply drop (0.34 MPa, a
+    retraction's at 18 MPa) rises 60 samples after the command and falls 4000 samples later; the
+    retraction's first sample reads 0.3 MPa low (one sample's noise at 3 sigma). The drop's 20 ms
+    (40-sample) mean, the samples before the command at the hold level, reaches half the level
+    when 20 of its samples are the drop's, 79 samples after the command (by hand), and falls
+    below it when 19 are, 4080 after; the spike is 0.3/40 MPa of it. Restarted at the command,
+    a mean of one sample took the spike for the start (79 samples, 40 ms, early)."""
+    _, _, cal, _ = face
+    rate, level, p_hold = 2000.0, 0.34e6, 20e6
+    cmd, drop = [0.0] * 2000, [0.0] * 2000
+    starts = []
+    for direction in (1.0, -1.0):
+        starts.append(len(cmd))
+        move = np.zeros(6000)
+        move[60:4060] = level
+        if direction < 0:
+            move[0] = 0.3e6
+        cmd += [direction] * 6000 + [0.0] * 2000
+        drop += list(move) + [0.0] * 2000
+    t = np.arange(len(cmd)) / rate
+    p_in = p_hold - np.array(drop)
+    lg = Log(Path("spike.csv"), t, np.array(cmd), {"p_in": p_in, "p_out": np.full(len(t), 0.2e6)},
+             metadata={"sample_rate_hz": rate}, cylinder="A")
+    (stroke,) = full_strokes(lg)  # the retraction: the extension came from a stop not seen
+    assert stroke.direction == "retract"
+    assert (stroke.start - starts[1], stroke.stop - starts[1]) == (79, 4080)
+    learner = StrokeLearner(cal, "DN20", ["A"], 0.9, rate)
+    learner.update(t, lg.valve_cmd, p_in, lg.channels["p_out"], cylinders=["A"])
+    ((name, direction, _, _, duration),) = learner.strokes
+    assert (name, direction) == ("A", "retract") and duration == pytest.approx((4080 - 79) / rate, abs=1e-9)
 
 
 def test_a_face_on_one_time_axis_gives_the_same_strokes_fed_together(face, dn20):

@@ -160,12 +160,13 @@ def _chunk(time, cmd, p_in, p_out, load, cols, state, ring, write_ring, c_ring, 
                 last = u
             if moving:
                 k = int(st[K])
-                # the drop from the rest level: p_in's running mean over the move's last MEAN (fewer at
-                # its start), the same sums as moving_average's cumulative one
+                # the drop from the rest level: p_in's running mean over the move's last MEAN, the
+                # samples before the command in it at the hold level (as ``_flow_window`` has it),
+                # the same sums as moving_average's cumulative one
                 st[C_SUM] += pi
                 c_ring[j, (k + 1) % (width + 1)] = st[C_SUM]
                 lo = max(k + 1 - width, 0)
-                mean = (st[C_SUM] - c_ring[j, lo % (width + 1)]) / (k + 1 - lo)
+                mean = (st[C_SUM] - c_ring[j, lo % (width + 1)] + (width - (k + 1 - lo)) * st[BEFORE]) / width
                 d = st[BEFORE] - mean
                 dir_row = 0 if st[DIR] > 0.0 else 1
                 a_in, a_out, force, expo = models[dir_row, 0], models[dir_row, 1], models[dir_row, 2], models[dir_row, 3]

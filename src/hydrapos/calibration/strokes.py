@@ -155,8 +155,14 @@ def _flow_window(time, p_in, a, b, p_hold, rate) -> tuple[int, int] | None:
     """The samples [start, stop) of a move during which fluid flowed, from the signature:
     the supply drop rises through half its level when the flow starts and falls through it
     (for ``BELOW``) when the piston stops. Both crossings lag by the same running mean, so
-    the window's length is unbiased. None if the move did not end on a stop."""
-    d = p_hold - moving_average(p_in[a:b], max(1, int(MEAN * rate)))
+    the window's length is unbiased: the samples before the command count in it at the hold
+    level (the valve closed, no drop), so that it is a full mean from the command on. (Restarted
+    at the command, its first samples were a mean of one, two, ...: a retraction's half level,
+    0.17 MPa at 18 MPa, is 1.7 standard deviations of one sample's 0.1 MPa noise, and one
+    retraction in eight to sixteen took its first sample's noise for the start, 16-33 ms before
+    the rise, its k 0.2-0.45 % low.) None if the move did not end on a stop."""
+    width = max(1, int(MEAN * rate))
+    d = p_hold - moving_average(np.concatenate([np.full(width - 1, p_hold), p_in[a:b]]), width)[width - 1:]
     t = time[a:b] - time[a]
     window = (t > SETTLE) & (t <= SETTLE + LEVEL)
     if window.sum() < int(MIN_READ * rate):

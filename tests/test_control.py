@@ -10,6 +10,7 @@ from hydrapos.calibration.delays import identify_delays
 from hydrapos.calibration.points import calibrate_points
 from hydrapos.calibration.strokes import points_from_logs
 from hydrapos.control import PressureBased, SensorFeedback, TimeBased, run_move, run_moves
+from hydrapos.estimation import kernel as EK
 from hydrapos.experiments.paper import bench_sweep_runs
 from hydrapos.physics.operating_point import solve
 from hydrapos.sim.plant import Plant, Step
@@ -210,6 +211,32 @@ def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tune
     assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
     said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
     assert 0.35 <= said < 0.7 and r.final < 0.36
+
+
+def test_a_blocked_ram_on_the_way_to_a_stop_without_a_rest_is_switched_off(dn20, tuned):
+    """The obstacle at 350 mm on a move to the extended stop (900 mm), no rest before it: the
+    estimator flags the stall sparsely and runs on, as on a move short of a stop, and the flags
+    are one stall here too (before, the estimate ran on to within 5 % of the stop, which it took
+    for the stop: "done" at 900 mm, the valve on 2.7 s against the block). Off within
+    ``stall_time`` + 0.5 s of the block, the fault names where, short of the stop. Within the
+    stop's reach (an obstacle at 700 mm at 5 MPa, the estimate at its first flag 130 mm short, where
+    an unknown 2 x 15 kN could have carried a piston ahead of its estimate by 170-215 mm over a full
+    stroke) the flow's stop is the stop, the estimator's rule after a rest: the move is done there
+    and the estimate put at the stop. (After a 1 s rest the same obstacle is a fault: the estimate,
+    held where the stall was called, is 190 mm short; without the rest it ran on to its first flag.)"""
+    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    r = run_moves(plant, ctl, 0.9, settle=0.3)[0]
+    assert r.status == "fault" and "blocked ram" in r.fault, (r.status, r.fault)
+    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
+    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
+    said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
+    assert 0.35 <= said < 0.9 and r.final < 0.36
+    plant = _Obstacle(dn20, supply_pressure=5e6, seed=9, at=0.7)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    r = run_moves(plant, ctl, 0.9, settle=0.3)[0]
+    assert r.status == "done" and ctl.believed_position()[0] == 0.9 and r.final < 0.71, (r.status, r.fault)
+    assert ctl.estimator.state[0, EK.AT_STOP] == 1.0
 
 
 def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn20):

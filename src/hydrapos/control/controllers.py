@@ -305,6 +305,7 @@ class PressureBased(_CutOff):
         self._stall_since = np.full(n, np.nan)  # when the flow last stopped far from any stop
         self._stall_last = np.full(n, np.nan)  # the last sample flagged so
         self._stall_x = np.full(n, np.nan)  # the estimate when the stall began
+        self._stall_near = np.zeros(n, dtype=bool)  # ... within the stop's reach, on a move to the stop
         # without the noise at rest to weigh its evidence by, the estimator flags a stall once per
         # stop_hold while the drop stays gone (and runs on): flags this close are one stall
         self._stall_gap = 2.0 * self.estimator.prm[:, EK.STOP_HOLD]
@@ -335,11 +336,23 @@ class PressureBased(_CutOff):
         self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
         stalled = (o["flags"][0] & EK.STALLED) > 0
         self._stall_last = np.where(stalled, time, self._stall_last)
-        # (a move to a stop keeps on where its estimate lags: the estimator re-zeros it within reach)
-        ongoing = stalled | (~self.to_stop & (time - self._stall_last <= self._stall_gap))
+        ongoing = stalled | (time - self._stall_last <= self._stall_gap)
         began = ongoing & np.isnan(self._stall_since)
-        self._stall_x = np.where(began, self._x, self._stall_x)
+        if began.any():
+            self._stall_x = np.where(began, self._x, self._stall_x)
+            # on a move to a stop, a flow that stopped within the stop's reach is the stop with the
+            # estimate behind the piston (an unknown load helped it): the estimator's own rule, which
+            # it applies itself only after 0.2 s of rest seen (without it it flags the stall and runs on)
+            stop = np.where(self.direction > 0, self.stroke, 0.0)
+            reach = EK.stop_reach(self.estimator.prm, self.estimator.state, self.direction.astype(float))
+            self._stall_near = np.where(began, self.to_stop & (np.abs(stop - self._x) <= reach), self._stall_near)
         self._stall_since = np.where(ongoing, np.where(began, time, self._stall_since), np.nan)
+        arrived = self._stall_near & (time - self._stall_since >= self.stall_time)  # (NaN compares false)
+        if arrived.any():  # at the stop: the move is done there, and the estimate put there
+            self._stopped |= arrived
+            self.estimator.rest_at_stop(arrived, self.direction)
+            self._x = self.estimator.x
+            self._stall_since[arrived] = np.nan
         if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 

@@ -250,6 +250,27 @@ def release_at(prm, state, direction, target):
     return out
 
 
+@njit(cache=True)
+def stop_reach(prm, state, direction):
+    """Per cylinder, how far [m] short of the stop of a move in ``direction`` a stop the drop
+    shows is that stop, as the loop judges one where the noise at rest weighs its evidence: the
+    estimate's own 4 sigma or 5 % of the stroke, and how far a load of STALL_LOAD_Z of the load's
+    spread (the observer's posterior, else ``load_sigma``) could have carried the piston ahead of
+    the estimate over the move so far (``_lag``)."""
+    n = prm.shape[0]
+    out = np.zeros(n)
+    for j in range(n):
+        pr, st, c = prm[j], state[j], direction[j]
+        out[j] = max(4.0 * st[SIG], 0.05 * pr[STROKE])
+        if c != 0.0:
+            observe = pr[OBSERVE] > 0.0 and pr[SUP_A] + pr[SUP_B] > 0.0
+            load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else pr[LOAD_SIGMA]
+            ext = c > 0.0
+            out[j] += _lag(c * (st[X] - st[X_START]), st[T_MOVE], pr[K_E] if ext else pr[K_R], pr[N_E] if ext else pr[N_R],
+                           pr[AIN_E] if ext else pr[AIN_R], load_sd)
+    return out
+
+
 # The loop's signatures: the readings (N, M) C-ordered rows (``update_by_cylinder``) or the
 # F-ordered transposes ``update`` reads in place, read-only (a log's channels may be: a writable
 # array converts), the rest C-ordered. numba's lazy dispatch compiled one loop per combination of

@@ -196,42 +196,34 @@ def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned)
     assert r.final < 0.36
 
 
-def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tuned):
-    """The same obstacle with no rest before the move: without the noise at rest the estimator
-    cannot weigh the stall's evidence, so it only flags it, once per ``stop_hold`` (50 ms) while
-    the drop stays gone, and runs on (before, the move ended "done" at 700 mm estimated with the
-    piston at 350). Flags that close are one stall: the valve goes off ``stall_time`` after its
-    first flag, which comes within 0.5 s of the block; the fault names where the estimate was
-    then, between the obstacle and the target."""
+@pytest.mark.parametrize("target", [0.7, 0.9])
+def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tuned, target):
+    """The same obstacle with no rest before the move, on the way to 700 mm and to the extended
+    stop: without the noise at rest the estimator cannot weigh the stall's evidence, so it only
+    flags it, once per ``stop_hold`` (50 ms) while the drop stays gone, and runs on (before, the
+    move to 700 mm ended "done" there estimated with the piston at 350; the move to the stop
+    until release 32, "done" at the stop, its estimate run on to within 5 % of it, the valve on
+    2.7 s against the block). Flags that close are one stall: the valve goes off ``stall_time``
+    after its first flag, which comes within 0.5 s of the block; the fault names where the
+    estimate was then, between the obstacle and the target."""
     plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")
-    r = run_moves(plant, ctl, 0.7, settle=0.3)[0]
+    r = run_moves(plant, ctl, target, settle=0.3)[0]
     assert r.status == "fault" and "blocked ram" in r.fault, (r.status, r.fault)
     t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
     assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
     said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
-    assert 0.35 <= said < 0.7 and r.final < 0.36
+    assert 0.35 <= said < target and r.final < 0.36
 
 
-def test_a_blocked_ram_on_the_way_to_a_stop_without_a_rest_is_switched_off(dn20, tuned):
-    """The obstacle at 350 mm on a move to the extended stop (900 mm), no rest before it: the
-    estimator flags the stall sparsely and runs on, as on a move short of a stop, and the flags
-    are one stall here too (before, the estimate ran on to within 5 % of the stop, which it took
-    for the stop: "done" at 900 mm, the valve on 2.7 s against the block). Off within
-    ``stall_time`` + 0.5 s of the block, the fault names where, short of the stop. Within the
-    stop's reach (an obstacle at 700 mm at 5 MPa, the estimate at its first flag 130 mm short, where
-    an unknown 2 x 15 kN could have carried a piston ahead of its estimate by 170-215 mm over a full
-    stroke) the flow's stop is the stop, the estimator's rule after a rest: the move is done there
-    and the estimate put at the stop. (After a 1 s rest the same obstacle is a fault: the estimate,
-    held where the stall was called, is 190 mm short; without the rest it ran on to its first flag.)"""
-    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
-    ctl = PressureBased(tuned, 0.9, pipe="DN20")
-    r = run_moves(plant, ctl, 0.9, settle=0.3)[0]
-    assert r.status == "fault" and "blocked ram" in r.fault, (r.status, r.fault)
-    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
-    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
-    said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
-    assert 0.35 <= said < 0.9 and r.final < 0.36
+def test_a_stall_within_the_stop_s_reach_without_a_rest_is_the_stop(dn20, tuned):
+    """On a move to the extended stop without a rest, an obstacle at 700 mm at 5 MPa: the estimate
+    at the stall's first flag is 130 mm short, within the stop's reach (an unknown 2 x 15 kN could
+    have carried a piston ahead of its estimate by 170-215 mm over a full stroke there), so the
+    flow's stop is the stop, the estimator's rule after a rest: the move is done, the estimate put
+    at the stop and resting there. (After a 1 s rest the same obstacle is a fault: the estimate,
+    held where the stall was called, is 190 mm short; without the rest it ran on to its first
+    flag.)"""
     plant = _Obstacle(dn20, supply_pressure=5e6, seed=9, at=0.7)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")
     r = run_moves(plant, ctl, 0.9, settle=0.3)[0]

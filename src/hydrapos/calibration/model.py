@@ -129,13 +129,17 @@ class Calibration:
         sigma = np.hypot(model.k_sigma * own.factor, model.k * np.nan_to_num(own.sigma))
         return replace(model, k=model.k * own.factor, k_sigma=float(sigma))
 
+    def valve_delays(self, cylinder: str | None) -> dict[str, float]:
+        """The delays of one cylinder's own valve (:attr:`cylinder_valves`, its opening dip left
+        out: what the estimator's settings take); empty where it has none."""
+        return {k: v for k, v in self.cylinder_valves.get(cylinder, {}).items() if k != "opening_dip"}
+
     def of_cylinder(self, cylinder: str) -> "Calibration":
         """What one cylinder of a face is estimated with: every model with that cylinder's k
         (:meth:`model`), its valve's delays in place of the face's where it has them
-        (:attr:`cylinder_valves`), and no rows per cylinder."""
-        valve = {k: v for k, v in self.cylinder_valves.get(cylinder, {}).items() if k != "opening_dip"}
+        (:meth:`valve_delays`), and no rows per cylinder."""
         return replace(self, models={(p, d): self.model(p, d, cylinder) for p, d in self.models},
-                       delays={**self.delays, **valve}, cylinders={}, cylinder_valves={})
+                       delays={**self.delays, **self.valve_delays(cylinder)}, cylinders={}, cylinder_valves={})
 
     def save(self, path: str | Path) -> None:
         rows = []
@@ -164,7 +168,7 @@ class Calibration:
                                for (c, p, d), own in self.cylinders.items()]
         if self.cylinder_valves:
             doc["cylinder_valve"] = [{"cylinder": c, "opening_dip_ms": v["opening_dip"] * 1e3,
-                                      **_delays_table({k: x for k, x in v.items() if k != "opening_dip"})}
+                                      **_delays_table(self.valve_delays(c))}
                                      for c, v in self.cylinder_valves.items()]
         Path(path).write_text(tomli_w.dumps(doc), encoding="utf-8")
 

@@ -367,11 +367,12 @@ def per_cylinder_calibration(cal: Calibration, strokes: list[FullStroke], logs: 
 
         cal = replace(cal, cylinder_valves=cylinder_delays(logs, matched, pipe, valve_settings(cal.delays)))
     factors = cylinder_closure_factors(logs, cal, stroke, pipe)
-    for (p, d), m in cal.models.items():
+    for d in ("extend", "retract"):
+        m = cal.model(pipe, d)
         levels, _ = stroke_levels(strokes, m, stroke * m.area_in)
         for c, level in levels.items():
-            if (c, p, d) in factors:
-                factors[(c, p, d)] = replace(factors[(c, p, d)], stroke_k=level)
+            if (c, pipe, d) in factors:
+                factors[(c, pipe, d)] = replace(factors[(c, pipe, d)], stroke_k=level)
     return replace(cal, cylinders=factors)
 
 

@@ -383,8 +383,7 @@ class StrokeEstimator:
         est = cls(ext, ret, stroke, settings=settings, **kw)
         for j, c in enumerate(cylinders or ()):  # a cylinder's own valve: its delays in its row
             if c in calibration.cylinder_valves:
-                own = {k: v for k, v in calibration.cylinder_valves[c].items() if k != "opening_dip"}
-                _fill_settings(est.prm[j:j + 1], replace(settings, **own))
+                _fill_settings(est.prm[j:j + 1], replace(settings, **calibration.valve_delays(c)))
         return est
 
     def update(self, time, valve_cmd, p_in, p_out, out=None) -> dict[str, np.ndarray]:

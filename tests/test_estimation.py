@@ -150,12 +150,13 @@ def test_a_late_time_error_in_a_long_chunk_changes_nothing():
 
 
 @settings(max_examples=30, deadline=None)
-@given(m=st.integers(1, 2500), n=st.integers(1, 20), dtype=st.sampled_from([float, np.int64]),
+@given(m=st.integers(1, 2500), n=st.one_of(st.integers(1, 20), st.just(160)), dtype=st.sampled_from([float, np.int64]),
        order=st.sampled_from("CF"), read_only=st.booleans())
 def test_time_major_readings_give_what_the_same_rows_by_cylinder_give(m, n, dtype, order, read_only):
     """``update`` reads time-major readings in place, stretch by stretch (through their transpose);
     ``update_by_cylinder`` reads contiguous rows whole. The same readings give the same estimate,
-    whatever the length against the stretch, the number of cylinders, the number type, the
+    whatever the length against the stretch, the number of cylinders (160: rows 1.3 kB apart,
+    which ``update`` reads in memory order first, ``kernel.pre_read``), the number type, the
     memory order the readings come in and whether they may be written (a log's channels may not:
     the loop's signatures take read-only readings)."""
     rng = np.random.default_rng(m * 31 + n)
@@ -1077,3 +1078,15 @@ def test_estimate_says_where_the_flow_stopped_short_of_any_stop(dn20, calibratio
     est = pd.read_csv(tmp_path / "est.csv")
     x = est["x_est_mm"].to_numpy()
     assert 0.0 <= x[np.searchsorted(r.time, 6.0)] - x[np.searchsorted(r.time, 3.0)] < 20.0
+
+
+def test_the_pre_read_reads_one_value_of_every_cache_line():
+    """``kernel.pre_read`` sums one value per 64 bytes of each reading and each's last, so the
+    compiler cannot leave the reads out. By hand: 0..29 as (3, 10) has 0, 8, 16, 24 and 29 (77);
+    ten ones (0 and 8, and the last) 3; an empty stretch 0."""
+    from hydrapos.estimation import kernel as EK
+
+    a = np.arange(30.0).reshape(3, 10)
+    ro = np.ones((1, 10))
+    ro.flags.writeable = False  # a log's channel may be read-only
+    assert EK.pre_read(a, ro, np.empty((0, 4))) == 77.0 + 3.0

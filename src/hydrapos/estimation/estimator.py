@@ -409,8 +409,12 @@ class StrokeEstimator:
         if m > EK.TIME_CHUNK:
             self._check_time(time)  # whole, before the first stretch changes the state
         for k in range(0, m, EK.TIME_CHUNK):
-            # the loop reads each stretch of the time-major readings in place, through its transpose
-            self._run(time[k:k + EK.TIME_CHUNK], *(a[k:k + EK.TIME_CHUNK].T for a in readings), rows, k)
+            # the loop reads each stretch of the time-major readings in place, through its transpose;
+            # where its columns' samples lie far apart and it fits in the cache, read in memory order first
+            stretch = [a[k:k + EK.TIME_CHUNK] for a in readings]
+            if len(stretch[0]) > 1 and 8 * n >= EK.PRE_READ_ROW and 3 * stretch[0].nbytes <= EK.PRE_READ_BYTES:
+                EK.pre_read(*stretch)
+            self._run(time[k:k + EK.TIME_CHUNK], *(a.T for a in stretch), rows, k)
         return out
 
     def update_by_cylinder(self, time, valve_cmd, p_in, p_out, out=None) -> dict[str, np.ndarray]:

@@ -745,6 +745,40 @@ def _kernel(observer):
 # samples/s (update_by_cylinder 4.0e7); copying stretches into the cylinder-major layout first, as
 # before, 2.0e7 in another run beside 3.2e7 for this
 TIME_CHUNK = 1024
+# ``update`` reads a stretch of time-major readings once in memory order (``pre_read``) before the
+# loop reads each cylinder's column, where those reads are far apart and the stretch fits in the
+# cache: a column's samples lie a row apart (12 kB for 1500 cylinders), across pages, where the
+# processor's prefetchers do not follow, so the first cylinder of every eight waits on memory at
+# each sample; read in order first, the stretch comes at the memory's full pace and sits in the
+# cache for the loop. Measured through ``update`` (fresh estimators, medians of 5 alternated with
+# the pre-read off in one process, this VM: 1 MB L2 per core, 32 MB L3; % of one core at 2 kHz):
+# benchmarks/estimation.py's two faces of 1500 cylinders in 10 ms chunks 4.5 / 5.0 against 5.5 /
+# 6.0 (the estimates the same to the bit); 300 and 150 cylinders 1.7 against 1.9 and 0.81
+# against 0.97; chunks of 5 and 2 samples 11.3 / 19.2 against 13.2 / 20.7. Where it does not
+# pay: stretches past a few MB (the compiled loop alone, 1500 cylinders: 200 and 400 samples,
+# 7 and 14 MB, 4.6 / 4.5 % against 4.4 / 4.3; a batch's 1024-sample stretches, 36 MB, 7.0
+# against 7.2e7 samples/s), rows under 1 kB (12 cylinders in batch 3.2 against 3.5e7 samples/s,
+# where the prefetchers follow the column) and one sample per call (a row, read in order anyway)
+PRE_READ_BYTES = 4 << 20  # the three readings' stretch at most
+PRE_READ_ROW = 1024  # bytes from one sample of a cylinder to its next at least
+
+
+@njit(cache=True, inline="always")
+def _read_lines(a):
+    """The sum of one value per 64-byte cache line of a C-ordered array (and its last)."""
+    flat = a.ravel()
+    s = 0.0
+    for i in range(0, flat.size, 8):
+        s += flat[i]
+    return s + flat[flat.size - 1] if flat.size else s
+
+
+@njit(cache=True)
+def pre_read(cmd, p_in, p_out):
+    """Read a stretch of time-major readings (M, N), C-ordered, once in memory order, a value
+    of each cache line: the loop then finds them in the cache (``PRE_READ_BYTES``). Returns
+    their sum, so that the compiler keeps the reads."""
+    return _read_lines(cmd) + _read_lines(p_in) + _read_lines(p_out)
 
 
 @njit(cache=True)

@@ -139,22 +139,24 @@ def speed(cal, circuit, selfcal):
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
     memory) beside the memory floor of its traffic, and streaming through ``update`` in 10 ms
     chunks (with and without the load observer) and one sample per call (as a controller calls
-    it every 0.5 ms). Medians of 3 (streaming: one pass, of 10 s in chunks, of 2 s sample by
-    sample)."""
+    it every 0.5 ms). Medians of 3 (streaming: of 10 s in chunks, of 2 s sample by sample)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}
 
     def streaming(t, cmd, p_in, p_out, chunk, settings=None):
         """The share of one core that ``update`` takes in chunks of ``chunk`` samples at 2 kHz
-        (one pass over ``t``; a fresh estimator, its loop already compiled)."""
+        (the median of 3 passes over ``t``, each with a fresh estimator, its loop already compiled)."""
         StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n, settings=settings).update(
             t[:1], cmd[:1], p_in[:1], p_out[:1])  # compiled (the observer's loop) before the clock
-        est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n, settings=settings)
-        t0 = time.perf_counter()
-        for k in range(0, len(t), chunk):
-            est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
-        return (time.perf_counter() - t0) / (len(t) * 5e-4)
+        shares = []
+        for _ in range(3):
+            est = StrokeEstimator.from_calibration(cal, 0.9, pipe="DN20", n=n, settings=settings)
+            t0 = time.perf_counter()
+            for k in range(0, len(t), chunk):
+                est.update(t[k:k + chunk], cmd[k:k + chunk], p_in[k:k + chunk], p_out[k:k + chunk])
+            shares.append((time.perf_counter() - t0) / (len(t) * 5e-4))
+        return statistics.median(shares)
 
     def median_rate(call):
         walls = []

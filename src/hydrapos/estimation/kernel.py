@@ -250,24 +250,32 @@ def release_at(prm, state, direction, target):
     return out
 
 
+@njit(cache=True, inline="always")
+def _reach(pr, st, c, x, sig, t_move, lag):
+    """How far [m] short of the stop of a move in direction ``c`` a stop the drop shows is that
+    stop: the estimate's own 4 sigma (``sig``) or 5 % of the stroke, and with ``lag`` how far a
+    load of STALL_LOAD_Z of the load's spread (the observer's posterior, else ``load_sigma``)
+    could have carried the piston ahead of the estimate ``x`` over the move so far (``_lag``)."""
+    reach = max(4.0 * sig, 0.05 * pr[STROKE])
+    if lag:
+        observe = pr[OBSERVE] > 0.0 and pr[SUP_A] + pr[SUP_B] > 0.0
+        load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else pr[LOAD_SIGMA]
+        ext = c > 0.0
+        reach += _lag(c * (x - st[X_START]), t_move, pr[K_E] if ext else pr[K_R], pr[N_E] if ext else pr[N_R],
+                      pr[AIN_E] if ext else pr[AIN_R], load_sd)
+    return reach
+
+
 @njit(cache=True)
 def stop_reach(prm, state, direction):
     """Per cylinder, how far [m] short of the stop of a move in ``direction`` a stop the drop
-    shows is that stop, as the loop judges one where the noise at rest weighs its evidence: the
-    estimate's own 4 sigma or 5 % of the stroke, and how far a load of STALL_LOAD_Z of the load's
-    spread (the observer's posterior, else ``load_sigma``) could have carried the piston ahead of
-    the estimate over the move so far (``_lag``)."""
+    shows is that stop, as the loop judges one where the noise at rest weighs its evidence
+    (``_reach``)."""
     n = prm.shape[0]
     out = np.zeros(n)
     for j in range(n):
-        pr, st, c = prm[j], state[j], direction[j]
-        out[j] = max(4.0 * st[SIG], 0.05 * pr[STROKE])
-        if c != 0.0:
-            observe = pr[OBSERVE] > 0.0 and pr[SUP_A] + pr[SUP_B] > 0.0
-            load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else pr[LOAD_SIGMA]
-            ext = c > 0.0
-            out[j] += _lag(c * (st[X] - st[X_START]), st[T_MOVE], pr[K_E] if ext else pr[K_R], pr[N_E] if ext else pr[N_R],
-                           pr[AIN_E] if ext else pr[AIN_R], load_sd)
+        st = state[j]
+        out[j] = _reach(prm[j], st, direction[j], st[X], st[SIG], st[T_MOVE], direction[j] != 0.0)
     return out
 
 
@@ -646,14 +654,8 @@ def _kernel(observer):
                                 # or where a load it does not know could have carried the piston ahead
                                 # (not while the valve closes on a command: that ends the drop too; nor
                                 # without the noise at rest, which the evidence is weighed by: 0.2 s of it)
-                                reach = max(4.0 * sig, 0.05 * stroke)
                                 known = n_fast * dt >= MIN_EVIDENCE
-                                if raw == c and known:
-                                    load_sd = math.sqrt(st[LOAD_VAR]) if observe and st[LOAD_VAR] > 0.0 else load_sig
-                                    ext = c > 0.0
-                                    reach += _lag(c * (x - st[X_START]), t_move, k_e if ext else k_r, n_e if ext else n_r,
-                                                  ain_e if ext else ain_r, load_sd)
-                                if abs(x - target) <= reach:
+                                if abs(x - target) <= _reach(pr, st, c, x, sig, t_move, raw == c and known):
                                     x = target
                                     st[FILL] = 0.0
                                     sig = stop_sig

@@ -775,11 +775,15 @@ def _read_lines(a):
     return s + flat[flat.size - 1] if flat.size else s
 
 
-@njit(cache=True)
+_READINGS = types.Array(types.float64, 2, "C", readonly=True)  # (writable arrays convert)
+
+
+@njit(types.float64(_READINGS, _READINGS, _READINGS), cache=True)
 def pre_read(cmd, p_in, p_out):
     """Read a stretch of time-major readings (M, N), C-ordered, once in memory order, a value
     of each cache line: the loop then finds them in the cache (``PRE_READ_BYTES``). Returns
-    their sum, so that the compiler keeps the reads."""
+    their sum, so that the compiler keeps the reads. One signature, compiled at import (numba's
+    cache), so that no two processes add signatures to its cache at once."""
     return _read_lines(cmd) + _read_lines(p_in) + _read_lines(p_out)
 
 

@@ -9,8 +9,9 @@ Prints:
   into one reused set of outputs, as a log written out block by block is taken), through
   ``update_by_cylinder`` ((N, M) in) and for the compiled loop alone, beside the machine's memory
   floor for the same traffic measured in the same run, and streaming 1500 cylinders at 2 kHz in
-  10 ms chunks (with and without the load observer) and one sample per call (a closed loop's
-  way) as the share of one core, and the stroke learner beside it (``StrokeLearner``, 10 ms
+  10 ms chunks (with and without the load observer; every cylinder's moves as they are, and one
+  cylinder in ten moving) and one sample per call (a closed loop's way) as the share of one
+  core, and the stroke learner beside it (``StrokeLearner``, 10 ms
   chunks: the face's moves as they are, one cylinder in ten moving, none);
 - accuracy on simulator runs it was not calibrated on (other seeds, pressures between and
   beyond the calibration's, partial strokes, holds and reversals; no load, an unknown 20 kN
@@ -209,20 +210,26 @@ def speed(cal, circuit, selfcal):
         share = streaming(t, cmd, p_in, p_out, 20)  # 10 ms chunks at 2 kHz
         per_sample = streaming(t[:4000], cmd, p_in, p_out, 1)  # a closed loop's way, for 2 s of the face
         observed = streaming(t, cmd, p_in, p_out, 20, EstimatorSettings(observe_load=True))
-        # the learner: every cylinder's moves as they are, one in ten of them moving (the others at
-        # rest, as a face's supports advance a few at a time), and none moving
+        # one in ten of the cylinders moving (the others at rest, as a face's supports advance a few
+        # at a time): the estimator without and with the load observer, and the learner beside it
+        # (every cylinder's moves as they are, one in ten moving, none)
         tenth = np.where(np.arange(n) % 10 == 0, cmd, 0.0)
+        share_tenth = streaming(t, tenth, p_in, p_out, 20)
+        observed_tenth = streaming(t, tenth, p_in, p_out, 20, EstimatorSettings(observe_load=True))
         learn = [learning(c, p_in, p_out) for c in (cmd, tenth, np.zeros_like(cmd))]
         print(f"{label} face ({n} cylinders x {m} samples, one core, median of 3): batch through update "
               f"{batch:.3g} samples/s (in 1 s blocks into reused outputs {in_blocks:.3g}), through update_by_cylinder {by_cylinder:.3g} samples/s, compiled loop alone "
               f"{loop:.3g} samples/s (the memory floor, 3 arrays read and 5 written, {floor:.3g}); streaming at 2 kHz "
-              f"in 10 ms chunks {100 * share:.1f} % of one core ({100 * observed:.1f} % with the load observer), one "
+              f"in 10 ms chunks {100 * share:.1f} % of one core ({100 * observed:.1f} % with the load observer; one in ten "
+              f"cylinders moving {100 * share_tenth:.1f} / {100 * observed_tenth:.1f} %), one "
               f"sample per call (a closed loop) {100 * per_sample:.1f} %; the stroke learner beside it in 10 ms chunks "
               f"{100 * learn[0]:.1f} % (one in ten cylinders moving {100 * learn[1]:.1f} %, none {100 * learn[2]:.1f} %)")
         figures[label] = {"batch_samples_per_s": batch, "batch_blocks_samples_per_s": in_blocks,
                           "batch_by_cylinder_samples_per_s": by_cylinder,
                           "loop_samples_per_s": loop, "memory_floor_samples_per_s": floor,
                           "streaming_core_share": share, "streaming_observer_core_share": observed,
+                          "streaming_one_in_ten_moving_core_share": share_tenth,
+                          "streaming_observer_one_in_ten_moving_core_share": observed_tenth,
                           "streaming_per_sample_core_share": per_sample,
                           "learner_core_share": dict(zip(("as_is", "one_in_ten_moving", "none_moving"), learn))}
     return figures

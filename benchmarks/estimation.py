@@ -139,8 +139,8 @@ def speed(cal, circuit, selfcal):
     fresh outputs included, and in blocks of ``BLOCK`` samples into one set of outputs), batch through ``update_by_cylinder`` ((N, M) in, as a log grouped
     by cylinder comes: fresh outputs included), the compiled loop alone (outputs already in
     memory) beside the memory floor of its traffic, and streaming through ``update`` in 10 ms
-    chunks (with and without the load observer) and one sample per call (as a controller calls
-    it every 0.5 ms). Medians of 3 (streaming: of 10 s in chunks, of 2 s sample by sample)."""
+    chunks (with and without the load observer; every cylinder moving as the face has it, and one
+    in ten) and one sample per call (as a controller calls it every 0.5 ms). Medians of 3 (streaming: of 10 s in chunks, of 2 s sample by sample)."""
     n, m = 1500, 20000  # 1500 cylinders x 10 s at 2 kHz = 3e7 samples
     t = np.arange(1, m + 1) * 5e-4
     figures = {}

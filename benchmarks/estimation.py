@@ -1,6 +1,6 @@
 """Speed and accuracy of the stroke estimator, measured on this machine.
 
-    python benchmarks/estimation.py [--json FILE] [--speed-only]
+    python benchmarks/estimation.py [--json FILE] [--speed-only | --accuracy-only]
 
 Prints:
 
@@ -238,7 +238,9 @@ def speed(cal, circuit, selfcal):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="also write the figures as one JSON object")
-    ap.add_argument("--speed-only", action="store_true", help="measure the speed only, not the accuracy")
+    only = ap.add_mutually_exclusive_group()
+    only.add_argument("--speed-only", action="store_true", help="measure the speed only, not the accuracy")
+    only.add_argument("--accuracy-only", action="store_true", help="measure the accuracy only, not the speed")
     args = ap.parse_args(argv)
     circuit = load_preset("paper-dn20")
     cal, tuned, selfcal, sister = calibrate(circuit)
@@ -249,7 +251,9 @@ def main(argv=None):
     d = {k: round(v * scale(k), 2) for k, v in tuned.delays.items() if k.startswith("delay_") and k != "delay_pressure"}
     print(f"calibrated on operating points at 5, 12, 20, 31 MPa; valve delays from three sensor logs (10 and 28 "
           f"MPa, 18 MPa under 15 kN): {d} (ms; slopes ms/MPa, load_off ms/kN)")
-    figures = {"speed": speed(cal, circuit, selfcal), "delays_ms": d}
+    figures = {"delays_ms": d}
+    if not args.accuracy_only:
+        figures["speed"] = speed(cal, circuit, selfcal)
     if not args.speed_only:
         print("stroke error at every sample of runs not used for calibration (DN20, other seeds and pressures):")
         figures["accuracy"] = measure_accuracy(circuit, cal, tuned, selfcal, sister)

@@ -775,16 +775,23 @@ def _read_lines(a):
     return s + flat[flat.size - 1] if flat.size else s
 
 
-_READINGS = types.Array(types.float64, 2, "C", readonly=True)  # (writable arrays convert)
+@njit(cache=True)
+def _pre_read(cmd, p_in, p_out):
+    return _read_lines(cmd) + _read_lines(p_in) + _read_lines(p_out)
 
 
-@njit(types.float64(_READINGS, _READINGS, _READINGS), cache=True)
-def pre_read(cmd, p_in, p_out):
+def pre_read(cmd, p_in, p_out) -> float:
     """Read a stretch of time-major readings (M, N), C-ordered, once in memory order, a value
     of each cache line: the loop then finds them in the cache (``PRE_READ_BYTES``). Returns
-    their sum, so that the compiler keeps the reads. One signature, compiled at import (numba's
-    cache), so that no two processes add signatures to its cache at once."""
-    return _read_lines(cmd) + _read_lines(p_in) + _read_lines(p_out)
+    their sum, so that the compiler keeps the reads. Read through read-only views, so that it
+    is compiled once, on first use, for one signature (not at import, which an explicit one
+    costs every process 0.3 s; nor once per combination of writable and read-only readings)."""
+    views = []
+    for a in (cmd, p_in, p_out):
+        v = a.view()
+        v.flags.writeable = False
+        views.append(v)
+    return _pre_read(*views)
 
 
 @njit(cache=True)

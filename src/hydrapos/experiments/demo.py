@@ -51,7 +51,8 @@ LOAD = 20e3  # N: the unknown load of half the evaluation runs
 
 def _compile_estimator():
     """Compile the estimator's loops (both variants, both layouts) into numba's cache, and the
-    functions of its kernel that others call directly: which loop a call needs, the chamber's
+    functions of its kernel that others call directly: which loop a call needs, the pre-read of
+    ``update``'s readings, the chamber's
     compression (the closures' fill; float64 arguments, as there) and the controllers' release
     (else both of the control comparison's workers compile it at once)."""
     import numpy as np
@@ -61,6 +62,7 @@ def _compile_estimator():
     kernel._kernel(False)
     kernel._kernel(True)
     kernel._observes(np.zeros((1, kernel.N_PARAM)))
+    kernel.pre_read(*(np.zeros((2, 1)) for _ in range(3)))
     kernel._compression(1.0, 0.5, 1.0, 20e6, 0.0, 0.005, 2e9, 0.16, 0.87, 1.0)
     kernel.release_at(np.zeros((1, kernel.N_PARAM)), np.zeros((1, kernel.N_STATE)), np.ones(1), np.ones(1))
 

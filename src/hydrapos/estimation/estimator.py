@@ -412,7 +412,7 @@ class StrokeEstimator:
             # the loop reads each stretch of the time-major readings in place, through its transpose;
             # where its columns' samples lie far apart and it fits in the cache, read in memory order first
             stretch = [a[k:k + EK.TIME_CHUNK] for a in readings]
-            if len(stretch[0]) > 1 and 8 * n >= EK.PRE_READ_ROW and 3 * stretch[0].nbytes <= EK.PRE_READ_BYTES:
+            if len(stretch[0]) > 1 and stretch[0].strides[0] >= EK.PRE_READ_ROW and 3 * stretch[0].nbytes <= EK.PRE_READ_BYTES:
                 EK.pre_read(*stretch)
             self._run(time[k:k + EK.TIME_CHUNK], *(a.T for a in stretch), rows, k)
         return out

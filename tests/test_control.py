@@ -190,45 +190,37 @@ def test_a_blocked_ram_is_switched_off_and_reported_where_it_stands(dn20, tuned)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")
     r = run_moves(plant, ctl, 0.7, settle=0.3, rest=1.0)[0]
     assert r.status == "fault" and "blocked ram" in r.fault, r.fault
+    assert r.command[0] == 1  # the rest seen: it drives at once
     t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
     assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.2
     assert 0.0 <= ctl.believed_position()[0] - 0.35 < 0.02
     assert r.final < 0.36
 
 
-@pytest.mark.parametrize("target", [0.7, 0.9])
-def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tuned, target):
-    """The same obstacle with no rest before the move, on the way to 700 mm and to the extended
-    stop: without the noise at rest the estimator cannot weigh the stall's evidence, so it only
-    flags it, once per ``stop_hold`` (50 ms) while the drop stays gone, and runs on (before, the
-    move to 700 mm ended "done" there estimated with the piston at 350; the move to the stop
-    until release 32, "done" at the stop, its estimate run on to within 5 % of it, the valve on
-    2.7 s against the block). Flags that close are one stall: the valve goes off ``stall_time``
-    after its first flag, which comes within 0.5 s of the block; the fault names where the
-    estimate was then, between the obstacle and the target."""
-    plant = _Obstacle(dn20, supply_pressure=20e6, seed=9)
+@pytest.mark.parametrize("supply, at, target", [(20e6, 0.35, 0.7), (20e6, 0.35, 0.9), (20e6, 0.7, 0.9), (5e6, 0.7, 0.9)])
+def test_a_blocked_ram_is_switched_off_without_a_rest_before_the_move(dn20, tuned, supply, at, target):
+    """An obstacle with no rest before the move, on the way to 700 mm and to the extended stop:
+    the controller waits, valve off, until its estimator has seen 0.2 s of rest (the noise that
+    a stall's evidence is weighed by), so the stall is held and switched off as after a rest:
+    ``stall_time`` after it is called (within 0.2 s of the block; at 5 MPa the blocked ram's
+    water hammer lifts the drop's 0.2 s means back once, 0.17 s after the block, and the stall
+    is called again 0.09 s later: off 0.76 s after the block, as after a 1 s rest), the fault naming where the
+    estimate was held, past the obstacle by what the piston moves in the detector's 70-90 ms
+    and what the estimate was ahead of it (measured: 17 mm at 20 MPa, 25 mm at 5 MPa; the
+    piston itself is pushed back from the obstacle by its 2 MN). Before release 34 the move drove at once
+    and its estimator only flagged the stall now and then and ran on: the obstacle at 700 mm
+    at 5 and 20 MPa was "done" at the stop, 200 mm past where the piston stood."""
+    plant = _Obstacle(dn20, supply_pressure=supply, seed=9, at=at)
     ctl = PressureBased(tuned, 0.9, pipe="DN20")
     r = run_moves(plant, ctl, target, settle=0.3)[0]
     assert r.status == "fault" and "blocked ram" in r.fault, (r.status, r.fault)
-    t_off = r.time[np.flatnonzero(r.command)[-1] + 1]
-    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + 0.5
+    on = np.flatnonzero(r.command)
+    assert r.time[on[0]] - r.time[0] == pytest.approx(EK.MIN_EVIDENCE, abs=1e-3)  # waited for the rest
+    assert np.all(r.command[on[0]:on[-1] + 1] == 1)  # then drove, once
+    t_off = r.time[on[-1] + 1]
+    assert ctl.stall_time < t_off - plant.blocked_at < ctl.stall_time + (0.3 if supply < 10e6 else 0.2)
     said = float(re.search(r"stopped at (\d+) mm", r.fault).group(1)) * 1e-3
-    assert 0.35 <= said < target and r.final < 0.36
-
-
-def test_a_stall_within_the_stop_s_reach_without_a_rest_is_the_stop(dn20, tuned):
-    """On a move to the extended stop without a rest, an obstacle at 700 mm at 5 MPa: the estimate
-    at the stall's first flag is 130 mm short, within the stop's reach (an unknown 2 x 15 kN could
-    have carried a piston ahead of its estimate by 170-215 mm over a full stroke there), so the
-    flow's stop is the stop, the estimator's rule after a rest: the move is done, the estimate put
-    at the stop and resting there. (After a 1 s rest the same obstacle is a fault: the estimate,
-    held where the stall was called, is 190 mm short; without the rest it ran on to its first
-    flag.)"""
-    plant = _Obstacle(dn20, supply_pressure=5e6, seed=9, at=0.7)
-    ctl = PressureBased(tuned, 0.9, pipe="DN20")
-    r = run_moves(plant, ctl, 0.9, settle=0.3)[0]
-    assert r.status == "done" and ctl.believed_position()[0] == 0.9 and r.final < 0.71, (r.status, r.fault)
-    assert ctl.estimator.state[0, EK.AT_STOP] == 1.0
+    assert 0.0 <= said - at < 0.03 and r.final < at + 0.01
 
 
 def test_sensor_feedback_switches_a_blocked_ram_off_and_a_slow_start_on(dn10, dn20):

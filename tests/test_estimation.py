@@ -1051,6 +1051,21 @@ def test_a_stop_the_estimate_lags_is_taken_within_an_unknown_load_s_reach():
     assert out["x"][-1] < 0.845
 
 
+def test_the_rest_is_known_after_0_2_s_of_samples_however_the_clock_rounds():
+    """0.2 s of rest at 2 kHz is 400 samples; a clock that adds 0.5 ms steps rounds them (a step
+    of 0.0004999999999999727 s, 28 ulp short, puts 400 of them at 0.19999999999998908 s, and a
+    test of n*dt >= 0.2 flipped with every step): 400 samples are the rest, 399 are not."""
+    from hydrapos.estimation import kernel as EK
+
+    est = StrokeEstimator(FlowModel("X", "extend", "orifice", 0.025447, 0.014137, k=5e-6, force=1e4),
+                          FlowModel("X", "retract", "orifice", 0.014137, 0.025447, k=5e-6, force=1e4), 0.9, n=3)
+    est.state[:, EK.N_FAST] = 399.0, 400.0, 4000.0
+    for dt in (0.0005, 0.0004999999999999727, 0.0005000000000000004):
+        assert list(est.knows_the_rest(dt)) == [False, True, True]
+    assert not est.knows_the_rest(float("nan")).any()  # no step seen yet
+    assert EK.knows_rest(400.0, 0.0004999999999999727) and not EK.knows_rest(399.0, 0.0005)
+
+
 def test_estimate_says_where_the_flow_stopped_short_of_any_stop(dn20, calibration, tmp_path, capsys):
     """A ram blocked mid-stroke (a 2 MN force, far beyond what 20 MPa pushes, from 1.5 s into an
     extension from the retracted stop: the piston stops near 250 mm by the simulator) takes no

@@ -90,6 +90,7 @@ class Controller:
         self.switchings = np.zeros(self.n, dtype=np.int64)
         # a target at a stop (0 or the stroke) is a move to the stop, each strategy its own way
         self.to_stop = (self.direction != 0) & ((target <= 0.0) | (target >= self.stroke))
+        self._driving = np.zeros(self.n, dtype=bool)  # (``_ready``)
         self._last = {ch: np.full(self.n, np.nan) for ch in self.channels}
         self._same = {ch: np.zeros(self.n, dtype=np.int64) for ch in self.channels}
         self._begin()
@@ -151,6 +152,10 @@ class Controller:
             stuck = going & (words != "")
             self.status[stuck], self.fault[stuck] = "fault", words[stuck]
             going &= ~stuck
+        ready = self._ready(time)
+        if ready is not None:  # a move that may not drive yet waits with its valve off; once on, it drives
+            self._driving |= going & ready
+            going &= self._driving
         stop = going & self._should_stop(time, measured)
         self.status[stop] = "done"
         self.switchings[stop] += 1
@@ -158,6 +163,11 @@ class Controller:
 
     def _observe(self, time: float, valve_cmd_now: np.ndarray, measured: dict) -> None:
         """Subclass hook: every sample, moving or not (estimators keep integrating)."""
+
+    def _ready(self, time: float) -> np.ndarray | None:
+        """Subclass hook: per cylinder whether its move may drive yet (None: every one may); one
+        that may not waits, moving but with its valve off, its on-time counting."""
+        return None
 
     def _trouble(self, time: float) -> np.ndarray | None:
         """Subclass hook: per cylinder what its own judgement finds wrong with the move ('' where
@@ -273,7 +283,13 @@ class PressureBased(_CutOff):
     where neither the estimate's uncertainty nor an unknown load can put the stop) for
     ``stall_time`` [s] is a blocked ram: the valve goes off and the move is a fault that says
     where. Pushing on would change nothing the pressures could see, and the estimate, held at the
-    stall, would never reach the target."""
+    stall, would never reach the target.
+
+    Every judgement of a stop or a stall weighs the supply line's drop against the noise of the
+    supply pressure at rest, so a move waits, its valve off, until the estimator has seen
+    ``MIN_EVIDENCE`` (0.2 s) of rest (:meth:`StrokeEstimator.knows_the_rest`): a controller
+    started and sent at once watches the supply that long first; one that has watched a face's
+    rests drives at once."""
 
     def __init__(self, calibration: Calibration, stroke: float, pipe: str | None = None,
                  observe_load: bool = False, run_on_per_load: tuple[float, float] | None = None,
@@ -302,13 +318,10 @@ class PressureBased(_CutOff):
         if not stall_time > 0.0:
             raise ValueError(f"stall_time {stall_time:g} s: must be positive")
         self.stall_time = stall_time
-        self._stall_since = np.full(n, np.nan)  # when the flow last stopped far from any stop
-        self._stall_last = np.full(n, np.nan)  # the last sample flagged so
+        self._stall_since = np.full(n, np.nan)  # when the flow stopped far from any stop
         self._stall_x = np.full(n, np.nan)  # the estimate when the stall began
-        self._stall_near = np.zeros(n, dtype=bool)  # ... within the stop's reach, on a move to the stop
-        # without the noise at rest to weigh its evidence by, the estimator flags a stall once per
-        # stop_hold while the drop stays gone (and runs on): flags this close are one stall
-        self._stall_gap = 2.0 * self.estimator.prm[:, EK.STOP_HOLD]
+        self._dt = np.nan  # s from one sample to the next, as the readings come
+        self._t_last = np.nan
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
@@ -334,30 +347,20 @@ class PressureBased(_CutOff):
         area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
         self._v = d * o["flow"][0] / area
         self._stopped |= (o["flags"][0] & EK.STOP_DETECTED) > 0
+        # a stall: the estimator holds the estimate and flags every sample until the drop is back
         stalled = (o["flags"][0] & EK.STALLED) > 0
-        self._stall_last = np.where(stalled, time, self._stall_last)
-        ongoing = stalled | (time - self._stall_last <= self._stall_gap)
-        began = ongoing & np.isnan(self._stall_since)
-        if began.any():
-            self._stall_x = np.where(began, self._x, self._stall_x)
-            # on a move to a stop, a flow that stopped within the stop's reach is the stop with the
-            # estimate behind the piston (an unknown load helped it): the estimator's own rule, which
-            # it applies itself only after 0.2 s of rest seen (without it it flags the stall and runs on)
-            stop = np.where(self.direction > 0, self.stroke, 0.0)
-            reach = EK.stop_reach(self.estimator.prm, self.estimator.state, self.direction.astype(float))
-            self._stall_near = np.where(began, self.to_stop & (np.abs(stop - self._x) <= reach), self._stall_near)
-        self._stall_since = np.where(ongoing, np.where(began, time, self._stall_since), np.nan)
-        arrived = self._stall_near & (time - self._stall_since >= self.stall_time)  # (NaN compares false)
-        if arrived.any():  # at the stop: the move is done there, and the estimate put there
-            self._stopped |= arrived
-            self.estimator.rest_at_stop(arrived, self.direction)
-            self._x = self.estimator.x
-            self._stall_since[arrived] = np.nan
+        began = stalled & np.isnan(self._stall_since)
+        self._stall_x = np.where(began, self._x, self._stall_x)
+        self._stall_since = np.where(stalled, np.where(began, time, self._stall_since), np.nan)
+        self._dt, self._t_last = time - self._t_last, time
         if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 
     def _position_speed(self, time, measured):
         return self._x, self._v
+
+    def _ready(self, time):
+        return self.estimator.knows_the_rest(self._dt)
 
     def _trouble(self, time):
         stuck = time - self._stall_since >= self.stall_time  # (NaN compares false)

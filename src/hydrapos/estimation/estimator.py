@@ -326,16 +326,13 @@ class StrokeEstimator:
         self.state[:, EK.SIG] = 0.0
         self.state[:, EK.AT_STOP] = (x0 <= 0.0) | (x0 >= self.prm[:, EK.STROKE])
 
-    def rest_at_stop(self, which, direction) -> None:
-        """Say that the cylinders ``which`` ((N,) booleans) stand at the stop of ``direction``
-        ((N,), +1 the extended one, -1 the retracted one), as the loop puts a stop it detects:
-        the estimate there with the stop's uncertainty, resting at the stop, no fill pending."""
-        which = np.broadcast_to(np.asarray(which, dtype=bool), (self.n,))
-        at = np.where(np.asarray(direction) > 0, self.prm[:, EK.STROKE], 0.0)
-        self.state[which, EK.X] = at[which]
-        self.state[which, EK.SIG] = self.prm[which, EK.STOP_SIGMA]
-        self.state[which, EK.AT_STOP] = 1.0
-        self.state[which, EK.FILL] = 0.0
+    def knows_the_rest(self, dt) -> np.ndarray:
+        """Per cylinder, whether it has seen ``MIN_EVIDENCE`` (0.2 s) of samples at rest, ``dt`` [s]
+        apart: the noise at rest that every judgement of a stop or a stall weighs the supply drop's
+        evidence by. Without it a stop is taken only within 4 sigma or 5 % of the stroke of the
+        estimate, and a stall is flagged now and then but not held (docs/estimation.md, "A stop or
+        a stall")."""
+        return EK.knows_rest.py_func(self.state[:, EK.N_FAST], dt)
 
     def set_k(self, extend, retract) -> None:
         """Give the cylinders new flow coefficients k [m³/s per N^n], (N,) or one for all, per

@@ -251,6 +251,14 @@ def release_at(prm, state, direction, target):
 
 
 @njit(cache=True, inline="always")
+def knows_rest(n_rest, dt):
+    """Whether ``n_rest`` samples at rest ``dt`` [s] apart are MIN_EVIDENCE of them, to within half a
+    sample (400 samples of 0.5 ms are 0.2 s however the clock's steps round). Scalars in the loop;
+    arrays through its ``py_func`` (``StrokeEstimator.knows_the_rest``)."""
+    return n_rest * dt >= MIN_EVIDENCE - 0.5 * dt
+
+
+@njit(cache=True, inline="always")
 def _reach(pr, st, c, x, sig, t_move, lag):
     """How far [m] short of the stop of a move in direction ``c`` a stop the drop shows is that
     stop: the estimate's own 4 sigma (``sig``) or 5 % of the stroke, and with ``lag`` how far a
@@ -264,19 +272,6 @@ def _reach(pr, st, c, x, sig, t_move, lag):
         reach += _lag(c * (x - st[X_START]), t_move, pr[K_E] if ext else pr[K_R], pr[N_E] if ext else pr[N_R],
                       pr[AIN_E] if ext else pr[AIN_R], load_sd)
     return reach
-
-
-@njit(cache=True)
-def stop_reach(prm, state, direction):
-    """Per cylinder, how far [m] short of the stop of a move in ``direction`` a stop the drop
-    shows is that stop, as the loop judges one where the noise at rest weighs its evidence
-    (``_reach``)."""
-    n = prm.shape[0]
-    out = np.zeros(n)
-    for j in range(n):
-        st = state[j]
-        out[j] = _reach(prm[j], st, direction[j], st[X], st[SIG], st[T_MOVE], direction[j] != 0.0)
-    return out
 
 
 # The loop's signatures: the readings (N, M) C-ordered rows (``update_by_cylinder``) or the
@@ -654,7 +649,7 @@ def _kernel(observer):
                                 # or where a load it does not know could have carried the piston ahead
                                 # (not while the valve closes on a command: that ends the drop too; nor
                                 # without the noise at rest, which the evidence is weighed by: 0.2 s of it)
-                                known = n_fast * dt >= MIN_EVIDENCE
+                                known = knows_rest(n_fast, dt)
                                 if abs(x - target) <= _reach(pr, st, c, x, sig, t_move, raw == c and known):
                                     x = target
                                     st[FILL] = 0.0

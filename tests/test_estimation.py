@@ -1051,6 +1051,30 @@ def test_a_stop_the_estimate_lags_is_taken_within_an_unknown_load_s_reach():
     assert out["x"][-1] < 0.845
 
 
+@pytest.mark.parametrize("pulse, delay_off, travel", [
+    (0.300, 0.10, 0.13879 * 0.320),  # the valve open as long as the command, 80 ms late
+    (0.060, 0.10, 0.13879 * 0.080),  # the command ends before the flow starts: it still comes
+    (0.020, 0.10, 0.13879 * 0.040 * 0.5),  # shorter than the valve's travel: its port half open
+    (0.020, 0.05, 0.0),  # its flow would end (at 70 ms) before it starts (80 ms): none
+])
+def test_a_pulse_shorter_than_the_on_delay_still_moves_the_piston(pulse, delay_off, travel):
+    """A command pulse, 1 s after rest, at a constant 20 MPa (no noise, no drop): the valve follows
+    its commands a delay late, so the flow runs from ``delay_on`` (80 ms) after the pulse began
+    to ``delay_off`` after it ended, even where the pulse ends before the flow starts (the
+    simulator's DN20 at 31.5 MPa: a 60 ms extending pulse moves the piston 19 mm, which the
+    estimate read as 0 before release 34). By hand Q/A2 = 5e-6 * sqrt(0.025447 * 20e6 - 1e4) /
+    0.025447 = 0.13879 m/s; a pulse shorter than the valve's travel (``run_on_hold`` 40 ms)
+    opens its port that share of the way."""
+    from hydrapos.estimation import EstimatorSettings
+
+    t = np.arange(1, int(2.0 / 0.0005) + 1) * 0.0005
+    cmd = np.where((t > 1.0 + 1e-9) & (t <= 1.0 + pulse + 1e-9), 1.0, 0.0)
+    settings = EstimatorSettings(delay_on=0.08, delay_off=delay_off, run_on_hold=0.04)
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.4, settings=settings)
+    out = est.update(t, cmd, np.full_like(t, 20e6), np.zeros_like(t))
+    assert out["x"][-1] - 0.4 == pytest.approx(travel, abs=1.5e-4)  # (a sample, 0.07 mm, each end)
+
+
 def test_the_rest_is_known_after_0_2_s_of_samples_however_the_clock_rounds():
     """0.2 s of rest at 2 kHz is 400 samples; a clock that adds 0.5 ms steps rounds them (a step
     of 0.0004999999999999727 s, 28 ulp short, puts 400 of them at 0.19999999999998908 s, and a

@@ -48,7 +48,13 @@ STALL = STOP_LLR + 1  # the drop gone far from the stop, the flow held at 0: 1 (
 X_START = STALL + 1  # m: the estimate where the move began
 HELD = X_START + 1  # m: the distance the model's flow would have moved a stalled piston (restored if it was a dip)
 D_LVL0 = HELD + 1  # Pa: the drop's 0.2 s means when the stall was called
-N_STATE = D_LVL0 + 1
+# a command that ended before the flow it opens had started (a pulse shorter than the on delay): its
+# direction (0: none) and when it began [s]; the valve still opens, the flow from the on delay after
+# the pulse began to the off delay after it ended; and the share of the full opening's flow a pulse's
+# port leaves out (PULSE_CUT, 0 for any other move): a pulse shorter than the valve's travel
+# (``run_on_hold``: its dead time and half its closing) opens its port part way, in proportion
+PULSE, T_PULSE, PULSE_CUT = D_LVL0 + 1, D_LVL0 + 2, D_LVL0 + 3
+N_STATE = PULSE_CUT + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
 LOAD_PRIOR, B_HOLD, E_EXT, E_RET = KM, KM + 1, KM + 2, KM + 3
 LOAD_VAR, P_BB, VAR_EXT, VAR_RET = (KP + (N_KF + 1) * i for i in range(N_KF))  # the variances
@@ -382,13 +388,16 @@ def _kernel(observer):
                 # is a close then an open, both timed from the one command
                 raw = cmd[j, i]
                 if raw != cmd_raw:
+                    st[PULSE] = cmd_raw if raw == 0.0 and c == 0.0 else 0.0  # (its opening still pending)
+                    st[T_PULSE] = t_change
                     cmd_raw = raw
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
                     run_dir = c if raw == 0.0 and at_stop == 0.0 and st[STALL] == 0.0 else 0.0  # a valve-off: the run-on begins
                     run_d = run_gap = 0.0
                 c_new = c
-                if raw != c:
+                want = raw if raw != 0.0 or c != 0.0 else st[PULSE]  # the opening pending, or the command
+                if want != c:
                     # the delays drift with the supply pressure (the hold level before the move), the
                     # stop delays with the load (the estimated one) too: one pushing the rod in stops
                     # an extension sooner and carries a retraction on as the hoses unload into the
@@ -414,12 +423,17 @@ def _kernel(observer):
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
                         run_tau = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
                     if c == 0.0:
-                        if t - t_change >= (on_e if raw > 0.0 else on_r):
-                            c_new = raw
+                        if t - (t_change if raw != 0.0 else st[T_PULSE]) >= (on_e if want > 0.0 else on_r):
+                            # a pulse's flow ends off delay after its end: it may end before it starts
+                            if raw != 0.0 or t - t_change < (off_e if want > 0.0 else off_r):
+                                c_new = want
+                                st[PULSE_CUT] = 0.0 if raw != 0.0 else max(1.0 - (t_change - st[T_PULSE]) / max(run_hold, 1e-3), 0.0)
+                            st[PULSE] = 0.0
                     elif t - t_change >= (off_e if c > 0.0 else off_r):
                         c_new = 0.0
                         if raw != 0.0 and t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw
+                            st[PULSE_CUT] = 0.0
                 pi = p_in[j, i]
                 po = p_out[j, i]
                 # in range (a NaN compares false)
@@ -674,6 +688,8 @@ def _kernel(observer):
                                     q = q_last = 0.0
                     else:
                         q = q_last  # hold the last good flow through a dropout
+                    if st[PULSE_CUT] > 0.0:  # a pulse's port, part way open
+                        q *= 1.0 - st[PULSE_CUT]
                     if q > 0.0:
                         dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
                         if st[FILL] > 0.0:  # the flow still compresses the chamber's fluid

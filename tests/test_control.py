@@ -163,6 +163,22 @@ def test_supply_collapsing_mid_move_stops_at_the_maximum_on_time(dn20, tuned):
     assert r.final < 0.8
 
 
+@pytest.mark.parametrize("supply, distance", [(20e6, 0.005), (20e6, 0.010), (31.5e6, 0.005), (31.5e6, 0.010)])
+def test_a_short_extension_is_a_pulse_that_ends_at_its_target(dn20, tuned, supply, distance):
+    """A move shorter than a valve-off lets the piston run (DN20 extending at 20-31.5 MPa: the flow
+    comes 77 ms after the command and runs 113 ms after the off, 20-27 mm): the controller goes
+    off before the flow has started, where its estimator, run on with the valve off, ends at the
+    target, and the piston stops within 3.5 mm of it (the estimator reads such pulses within
+    2.6 mm on the simulator, plus a control period's travel). Before release 34 it went off at
+    the flow's first sample, as its speed times the run-on reached the target: 9-19 mm past a
+    5-10 mm target, the same distance whatever the target."""
+    plant = Plant(dn20, supply_pressure=supply, x0=0.45, seed=5)
+    ctl = PressureBased(tuned, 0.9, pipe="DN20")
+    r = run_moves(plant, ctl, 0.45 + distance, settle=0.5, rest=1.0)[0]
+    assert r.status == "done" and abs(r.error) < 3.5e-3, (r.status, r.error)
+    assert r.time_to_target < ctl.estimator.prm[0, EK.DELAY_ON_EU]  # a pulse: off before the flow came
+
+
 class _Obstacle(Plant):
     """A plant whose piston meets an obstacle at ``at`` [m] while extending: from the first
     sample past it a 2 MN force (far beyond what the supply pushes) holds the rod."""

@@ -1075,6 +1075,27 @@ def test_a_pulse_shorter_than_the_on_delay_still_moves_the_piston(pulse, delay_o
     assert out["x"][-1] - 0.4 == pytest.approx(travel, abs=1.5e-4)  # (a sample, 0.07 mm, each end)
 
 
+def test_where_a_pulse_would_end_is_told_before_its_flow_starts():
+    """20 ms into a command at 20 MPa (its flow due at 80 ms), asked where a valve-off at the next
+    sample would leave the estimate: by hand the pulse of 20.5 ms runs its flow from 80 to 120.5 ms
+    at 0.13879 m/s (as in the pulse test above), half open (20.5 / 40 ms of the valve's travel):
+    2.88 mm; the estimator's own state is left as it was (it then ends where it was told)."""
+    from hydrapos.estimation import EstimatorSettings
+
+    t = np.arange(1, int(1.0205 / 0.0005) + 1) * 0.0005
+    settings = EstimatorSettings(delay_on=0.08, delay_off=0.10, run_on_hold=0.04)
+    est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.4, settings=settings)
+    p_in = np.full_like(t, 20e6)
+    est.update(t, np.where(t > 1.0 + 1e-9, 1.0, 0.0), p_in, np.zeros_like(t))
+    before = est.state.copy()
+    end = est.end_if_off([True], [20e6], [0.0], 0.0005, 0.5)
+    assert end[0] - 0.4 == pytest.approx(0.13879 * 0.0405 * 0.0205 / 0.04, abs=1.5e-4)
+    assert np.array_equal(est.state, before)
+    t2 = t[-1] + np.arange(1, 1001) * 0.0005
+    out = est.update(t2, np.zeros_like(t2), np.full_like(t2, 20e6), np.zeros_like(t2))
+    assert out["x"][-1] == pytest.approx(end[0], abs=1e-12)
+
+
 def test_the_rest_is_known_after_0_2_s_of_samples_however_the_clock_rounds():
     """0.2 s of rest at 2 kHz is 400 samples; a clock that adds 0.5 ms steps rounds them (a step
     of 0.0004999999999999727 s, 28 ulp short, puts 400 of them at 0.19999999999998908 s, and a

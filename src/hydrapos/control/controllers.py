@@ -13,7 +13,8 @@ shape (N,), as :class:`hydrapos.sim.plant.Readings` gives them) and returns the 
 - :class:`PressureBased` — the paper's method: the stroke estimated from inlet and return
   pressure, the valve off when the estimate plus the predicted run-on (estimated speed × the
   identified off delay, corrected for the estimated load where the load observer runs)
-  reaches the target.
+  reaches the target; a move shorter than that run-on a pulse, off before its flow has started
+  where the estimator, run on with the valve off, ends at the target.
 - :class:`SensorFeedback` — the same cut-off on a displacement sensor.
 
 Safety in every one (:class:`Controller`): one command per cylinder (never both solenoids); a
@@ -200,6 +201,10 @@ START_ALLOWANCE = 0.5
 #: reached it: a sensor mounted or scaled off by up to 1 % of the stroke reads the stop there
 STOP_READING = 0.01
 
+#: s: how far ahead the pressure-based controller runs its estimator with the valve off to see where a
+#: pulse would end: past any stop delay (the presets' 45-125 ms, longer under a load) and the run-on
+PULSE_HORIZON = 0.5
+
 REST_TAU = 0.2  # s: the running mean of p_in at rest a pressure-scaled time-based controller reads the supply from
 
 
@@ -342,6 +347,7 @@ class PressureBased(_CutOff):
         p_in = np.asarray(measured["p_in"], dtype=float).reshape(1, -1)
         p_out = np.asarray(measured["p_out"], dtype=float).reshape(1, -1)
         o = self.estimator.update([time], cmd, p_in, p_out)
+        self._p_in, self._p_out = p_in[0], p_out[0]
         self._x = o["x"][0]
         d = np.where(self.status == "moving", self.direction, 0)
         area = np.where(d >= 0, self.estimator.prm[:, EK.AIN_E], self.estimator.prm[:, EK.AIN_R])
@@ -385,7 +391,18 @@ class PressureBased(_CutOff):
         # and the filling chamber's fluid expands into the run-on (the estimator's compression model)
         release = EK.release_at(self.estimator.prm, self.estimator.state, self.direction.astype(float),
                                 np.asarray(self.target, dtype=float))
-        return (self._x + self._v * np.maximum(run_on, 0.0) + release - self.target) * self.direction >= 0.0
+        cut = (self._x + self._v * np.maximum(run_on, 0.0) + release - self.target) * self.direction >= 0.0
+        # before the flow has started a valve-off still lets it come (from the start delay to the stop
+        # delay after the off), and until the filling chamber's compression is filled the piston does
+        # not follow it: a move shorter than that gives is cut off as the estimator, run on from now
+        # with the valve off, says it would end at the target (a pulse)
+        st = self.estimator.state
+        pending = self._driving & ~self.to_stop & (st[:, EK.CMD_RAW] == self.direction) & (
+            (st[:, EK.CMD] == 0.0) | (st[:, EK.FILL] > 0.0))
+        if pending.any():
+            end = self.estimator.end_if_off(pending, self._p_in, self._p_out, self._dt, PULSE_HORIZON)
+            cut = np.where(pending, (end - self.target) * self.direction >= 0.0, cut)
+        return cut
 
 
 class SensorFeedback(_CutOff):

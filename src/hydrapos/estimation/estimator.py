@@ -334,6 +334,29 @@ class StrokeEstimator:
         a stall")."""
         return EK.knows_rest.py_func(self.state[:, EK.N_FAST], dt)
 
+    def end_if_off(self, which, p_in, p_out, dt: float, seconds: float) -> np.ndarray:
+        """Where the estimate of each cylinder ``which`` ((N,) booleans) would end [m] if its
+        valve were commanded off at the next sample and its pressures stayed ``p_in``, ``p_out``
+        ((N,) [Pa]) for ``seconds``, samples ``dt`` apart: the loop run on a copy of their state,
+        so the pending flow of a command not yet effective, its chamber's fill and the run-on
+        come as the estimator itself would take them. The estimator's own state is left as it
+        is. (A controller asks it before the flow has started: :class:`PressureBased`.)"""
+        sel = np.flatnonzero(np.broadcast_to(np.asarray(which, dtype=bool), (self.n,)))
+        out = np.full(self.n, np.nan)
+        if not sel.size:
+            return out
+        m = max(int(np.ceil(seconds / dt)), 1)
+        t0 = self.state[sel[0], EK.T_LAST] if self.state[sel[0], EK.HAVE_T] > 0.0 else 0.0
+        time = t0 + dt * np.arange(1, m + 1)
+        state = np.ascontiguousarray(self.state[sel])
+        shape = (len(sel), m)
+        readings = [np.zeros(shape), np.repeat(np.asarray(p_in, dtype=float)[sel, None], m, axis=1),
+                    np.repeat(np.asarray(p_out, dtype=float)[sel, None], m, axis=1)]
+        rows = [np.empty(shape, dtype) for dtype in OUTPUTS.values()]
+        EK.run(time, *readings, np.ascontiguousarray(self.prm[sel]), state, *rows)
+        out[sel] = state[:, EK.X]
+        return out
+
     def set_k(self, extend, retract) -> None:
         """Give the cylinders new flow coefficients k [m³/s per N^n], (N,) or one for all, per
         direction: learnt ones (:class:`hydrapos.calibration.learning.StrokeLearner`), from the

@@ -169,7 +169,7 @@ def test_a_short_extension_is_a_pulse_that_ends_at_its_target(dn20, tuned, suppl
     comes 77 ms after the command and runs 113 ms after the off, 20-27 mm): the controller goes
     off before the flow has started, where its estimator, run on with the valve off, ends at the
     target, and the piston stops within 3.5 mm of it (the estimator reads such pulses within
-    2.6 mm on the simulator, plus a control period's travel). Before release 34 it went off at
+    2.9 mm on the simulator, plus a control period's travel). Before release 34 it went off at
     the flow's first sample, as its speed times the run-on reached the target: 9-19 mm past a
     5-10 mm target, the same distance whatever the target."""
     plant = Plant(dn20, supply_pressure=supply, x0=0.45, seed=5)

@@ -48,11 +48,12 @@ STALL = STOP_LLR + 1  # the drop gone far from the stop, the flow held at 0: 1 (
 X_START = STALL + 1  # m: the estimate where the move began
 HELD = X_START + 1  # m: the distance the model's flow would have moved a stalled piston (restored if it was a dip)
 D_LVL0 = HELD + 1  # Pa: the drop's 0.2 s means when the stall was called
-# a command that ended before the flow it opens had started (a pulse shorter than the on delay): its
-# direction (0: none) and when it began [s]; the valve still opens, the flow from the on delay after
-# the pulse began to the off delay after it ended; and the share of the full opening's flow a pulse's
-# port leaves out (PULSE_CUT, 0 for any other move): a pulse shorter than the valve's travel
-# (``run_on_hold``: its dead time and half its closing) opens its port part way, in proportion
+# a command that ended before the flow it opens had started (a pulse shorter than the on delay): the
+# valve still opens, the flow from the on delay after the pulse began to the off delay after it ended.
+# While its opening is pending the command stays the pulse's (CMD_RAW), PULSE is 1 and T_PULSE is when
+# the pulse began [s]. A pulse shorter than the valve's travel (``run_on_hold``: its dead time and half
+# its closing) opens its port part way, in proportion: the share of its flow that leaves out
+# (PULSE_CUT, m of stroke) is withheld at its start, as the chamber's compression is (FILL)
 PULSE, T_PULSE, PULSE_CUT = D_LVL0 + 1, D_LVL0 + 2, D_LVL0 + 3
 N_STATE = PULSE_CUT + 1
 RUN_ON_TAU = 0.05  # s: the expansion's time constant after the valve-off (the estimate follows it, not jumps)
@@ -387,17 +388,18 @@ def _kernel(observer):
                 # the valve acts on a command after its response time (per direction); a reversal
                 # is a close then an open, both timed from the one command
                 raw = cmd[j, i]
-                if raw != cmd_raw:
-                    st[PULSE] = cmd_raw if raw == 0.0 and c == 0.0 else 0.0  # (its opening still pending)
-                    st[T_PULSE] = t_change
-                    cmd_raw = raw
+                if raw != cmd_raw and (st[PULSE] == 0.0 or raw != 0.0):  # (a pulse's end is seen once)
+                    if raw == 0.0 and c == 0.0 and cmd_raw != 0.0:  # a pulse: its opening stays pending
+                        st[PULSE], st[T_PULSE] = 1.0, t_change
+                    else:
+                        cmd_raw = raw
+                        st[PULSE] = 0.0
                     t_change = t
                     st[REVERSAL] = 1.0 if c != 0.0 and raw == -c else 0.0
                     run_dir = c if raw == 0.0 and at_stop == 0.0 and st[STALL] == 0.0 else 0.0  # a valve-off: the run-on begins
                     run_d = run_gap = 0.0
                 c_new = c
-                want = raw if raw != 0.0 or c != 0.0 else st[PULSE]  # the opening pending, or the command
-                if want != c:
+                if cmd_raw != c:  # (the command, or a pulse's pending opening)
                     # the delays drift with the supply pressure (the hold level before the move), the
                     # stop delays with the load (the estimated one) too: one pushing the rod in stops
                     # an extension sooner and carries a retraction on as the hoses unload into the
@@ -422,18 +424,28 @@ def _kernel(observer):
                     off_r = max(off_r0 + s_off_r * dp_ref + g_off_r * load_at_rest, 0.0)
                     if raw == 0.0:  # the run-on's shape: full speed to run_hold, then slowing
                         run_tau = max((off_e if c > 0.0 else off_r) - run_hold, 1e-3)
-                    if c == 0.0:
-                        if t - (t_change if raw != 0.0 else st[T_PULSE]) >= (on_e if want > 0.0 else on_r):
-                            # a pulse's flow ends off delay after its end: it may end before it starts
-                            if raw != 0.0 or t - t_change < (off_e if want > 0.0 else off_r):
-                                c_new = want
-                                st[PULSE_CUT] = 0.0 if raw != 0.0 else max(1.0 - (t_change - st[T_PULSE]) / max(run_hold, 1e-3), 0.0)
+                    if c == 0.0 and st[PULSE] > 0.0:  # a pulse's opening
+                        if t - st[T_PULSE] >= (on_e if cmd_raw > 0.0 else on_r):
+                            # its flow ends off delay after its end, and may end before it starts; its
+                            # port opens the pulse's share of the valve's travel
+                            # (a command given again before the flow came: the move goes on as one)
+                            left = t_change + (off_e if cmd_raw > 0.0 else off_r) - t
+                            if raw != 0.0 or left > 0.0:
+                                c_new = cmd_raw
+                            if raw == 0.0 and left > 0.0:
+                                share = min((t_change - st[T_PULSE]) / max(run_hold, 1e-3), 1.0)
+                                q_pulse, pw_inv, pw_p = _flow(k_e, f_e + load, n_e, ain_e, aout_e, p_in[j, i], p_out[j, i], pw_inv, pw_p) \
+                                    if cmd_raw > 0.0 else _flow(k_r, f_r - load, n_r, ain_r, aout_r, p_in[j, i], p_out[j, i], pw_inv, pw_p)
+                                st[PULSE_CUT] = (1.0 - share) * q_pulse * (inv_ain_e if cmd_raw > 0.0 else inv_ain_r) * left
+                            cmd_raw = raw
                             st[PULSE] = 0.0
+                    elif c == 0.0:
+                        if t - t_change >= (on_e if raw > 0.0 else on_r):
+                            c_new = raw
                     elif t - t_change >= (off_e if c > 0.0 else off_r):
                         c_new = 0.0
                         if raw != 0.0 and t - t_change >= (on_e if raw > 0.0 else on_r):
                             c_new = raw
-                            st[PULSE_CUT] = 0.0
                 pi = p_in[j, i]
                 po = p_out[j, i]
                 # in range (a NaN compares false)
@@ -484,6 +496,8 @@ def _kernel(observer):
                         st[RUN_ON] = 0.0
                     if c_new == 0.0 or st[REVERSAL] > 0.0 or modulus <= 0.0:
                         st[FILL] = 0.0
+                    st[FILL] += st[PULSE_CUT]  # (a pulse's part-open port: what it does not pass)
+                    st[PULSE_CUT] = 0.0
                     c = c_new
                     t_move = 0.0
                     s_move = 0.0
@@ -688,8 +702,6 @@ def _kernel(observer):
                                     q = q_last = 0.0
                     else:
                         q = q_last  # hold the last good flow through a dropout
-                    if st[PULSE_CUT] > 0.0:  # a pulse's port, part way open
-                        q *= 1.0 - st[PULSE_CUT]
                     if q > 0.0:
                         dx = q * (inv_ain_e if c > 0.0 else inv_ain_r) * dt
                         if st[FILL] > 0.0:  # the flow still compresses the chamber's fluid

@@ -36,7 +36,7 @@ PULSE_MPA = (10.0, 20.0, 31.5)
 MOVES_MM = (-20.0, -10.0, -5.0, 5.0, 10.0, 20.0)
 MOVE_MPA = (5.0, 10.0, 20.0, 31.5)
 LOADS_KN = (0.0, 20.0)
-STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer")
+STRATEGIES = ("time-based", "pressure-based", "pressure + load observer", "self-calibrated + load observer", "sensor-feedback")
 
 
 def pulses(circuit, calibration) -> list[dict]:

@@ -7,7 +7,7 @@ so a move shorter than that is a pulse: the command ends before, or soon after, 
 started. Two figures per circuit, each calibrated as ``hydrapos compare`` calibrates it:
 
 - the estimator's reading of pulses of 10-300 ms from mid-stroke (450 mm) after a 1 s rest,
-  both ways, at 10, 20 and 31.5 MPa, against the simulator's true travel (the calibration with
+  both ways, at 5, 10, 20 and 31.5 MPa, against the simulator's true travel (the calibration with
   a displacement sensor's delays);
 - closed-loop moves of 5, 10 and 20 mm both ways from 450 mm at 5, 10, 20 and 31.5 MPa, under 0
   and 20 kN (+ pushes the rod in; a load no calibration saw), 1 s at rest before each: the final
@@ -32,7 +32,7 @@ from hydrapos.sim.plant import Plant, Step
 
 X0 = 0.45  # m: every pulse and move starts here, mid-stroke
 PULSES_S = (0.01, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15, 0.3)
-PULSE_MPA = (10.0, 20.0, 31.5)
+PULSE_MPA = (5.0, 10.0, 20.0, 31.5)
 MOVES_MM = (-20.0, -10.0, -5.0, 5.0, 10.0, 20.0)
 MOVE_MPA = (5.0, 10.0, 20.0, 31.5)
 LOADS_KN = (0.0, 20.0)

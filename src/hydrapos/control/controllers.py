@@ -396,13 +396,31 @@ class PressureBased(_CutOff):
         # delay after the off), and until the filling chamber's compression is filled the piston does
         # not follow it: a move shorter than that gives is cut off as the estimator, run on from now
         # with the valve off, says it would end at the target (a pulse)
+        # (asked only where it could matter: before the flow, where the target is within what a
+        # valve-off now could still give; while the fill lasts, where the rule above would go off)
         st = self.estimator.state
         pending = self._driving & ~self.to_stop & (st[:, EK.CMD_RAW] == self.direction) & (
-            (st[:, EK.CMD] == 0.0) | (st[:, EK.FILL] > 0.0))
+            ((st[:, EK.CMD] == 0.0) | (st[:, EK.FILL] > 0.0)))
+        if pending.any():
+            pending &= np.where(st[:, EK.CMD] == 0.0, np.abs(self.target - self._x) <= self._pulse_reach(), cut)
         if pending.any():
             end = self.estimator.end_if_off(pending, self._p_in, self._p_out, self._dt, PULSE_HORIZON)
             cut = np.where(pending, (end - self.target) * self.direction >= 0.0, cut)
         return cut
+
+    def _pulse_reach(self) -> np.ndarray:
+        """Per cylinder, a bound [m] on how far a valve-off now could still let the piston go: twice
+        the model's speed at the pressures of the sample for the stop delay and the load's change
+        of it (the flow of a pulse lasts at most its stop delay after the off). Only a move this
+        short is run on as a pulse: a long one's start costs no run of the estimator."""
+        prm, ext = self.estimator.prm, self.direction >= 0
+        load = self.estimator.state[:, EK.LOAD]
+        col = lambda e, r: np.where(ext, prm[:, e], prm[:, r])  # noqa: E731
+        drive = (col(EK.AIN_E, EK.AIN_R) * self._p_in - col(EK.AOUT_E, EK.AOUT_R) * self._p_out
+                 - col(EK.F_E, EK.F_R) - np.where(ext, load, -load))
+        speed = col(EK.K_E, EK.K_R) * np.maximum(drive, 0.0) ** col(EK.N_E, EK.N_R) / col(EK.AIN_E, EK.AIN_R)
+        delay = col(EK.DELAY_OFF_E, EK.DELAY_OFF_R) + np.abs(col(EK.LOAD_OFF_E, EK.LOAD_OFF_R) * load)
+        return 2.0 * speed * delay
 
 
 class SensorFeedback(_CutOff):

@@ -1075,6 +1075,25 @@ def test_a_pulse_shorter_than_the_on_delay_still_moves_the_piston(pulse, delay_o
     assert out["x"][-1] - 0.4 == pytest.approx(travel, abs=1.5e-4)  # (a sample, 0.07 mm, each end)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.02, 0.12), st.floats(0.02, 0.15), st.floats(0.0, 0.25), st.floats(0.0, 0.25))
+def test_a_longer_pulse_never_moves_the_piston_less(delay_on, delay_off, a, b):
+    """At constant pressures a longer command never moves the piston less, pulse or not (a
+    physical law the delay line and the part-open port must keep, across the pulse's end at
+    the start delay too); within a sample's travel (0.07 mm) for the clock's steps."""
+    from hydrapos.estimation import EstimatorSettings
+
+    def travel(pulse):
+        t = np.arange(1, int(1.8 / 0.0005) + 1) * 0.0005
+        cmd = np.where((t > 1.0 + 1e-9) & (t <= 1.0 + pulse + 1e-9), 1.0, 0.0)
+        settings = EstimatorSettings(delay_on=delay_on, delay_off=delay_off, run_on_hold=0.04)
+        est = StrokeEstimator(_model("extend"), _model("retract"), 0.9, x0=0.4, settings=settings)
+        return est.update(t, cmd, np.full_like(t, 20e6), np.zeros_like(t))["x"][-1]
+
+    short, long = sorted((a, b))
+    assert travel(short) <= travel(long) + 7e-5
+
+
 def test_where_a_pulse_would_end_is_told_before_its_flow_starts():
     """20 ms into a command at 20 MPa (its flow due at 80 ms), asked where a valve-off at the next
     sample would leave the estimate: by hand the pulse of 20.5 ms runs its flow from 80 to 120.5 ms

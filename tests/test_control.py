@@ -166,7 +166,7 @@ def test_supply_collapsing_mid_move_stops_at_the_maximum_on_time(dn20, tuned):
 @pytest.mark.parametrize("supply, distance", [(20e6, 0.005), (20e6, 0.010), (31.5e6, 0.005), (31.5e6, 0.010)])
 def test_a_short_extension_is_a_pulse_that_ends_at_its_target(dn20, tuned, supply, distance):
     """A move shorter than a valve-off lets the piston run (DN20 extending at 20-31.5 MPa: the flow
-    comes 77 ms after the command and runs 113 ms after the off, 20-27 mm): the controller goes
+    comes 77 ms after the command and runs 111 ms after the off, 20-27 mm): the controller goes
     off before the flow has started, where its estimator, run on with the valve off, ends at the
     target, and the piston stops within 3.5 mm of it (the estimator reads such pulses within
     2.9 mm on the simulator, plus a control period's travel). Before release 34 it went off at

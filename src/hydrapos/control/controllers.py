@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from hydrapos.calibration.learning import LAST_STOP, StrokeLearner
-from hydrapos.calibration.model import Calibration
+from hydrapos.calibration.model import Calibration, FlowModel
 from hydrapos.estimation import EstimatorSettings, StrokeEstimator
 from hydrapos.estimation import kernel as EK
 
@@ -326,7 +326,6 @@ class PressureBased(_CutOff):
         self._stall_since = np.full(n, np.nan)  # when the flow stopped far from any stop
         self._stall_x = np.full(n, np.nan)  # the estimate when the stall began
         self._dt = np.nan  # s from one sample to the next, as the readings come
-        self._t_last = np.nan
 
     def start(self, target, x0=None, t0=0.0):
         if x0 is not None:  # a move from a known position ...
@@ -346,6 +345,8 @@ class PressureBased(_CutOff):
         cmd = valve_cmd_now[None, :]
         p_in = np.asarray(measured["p_in"], dtype=float).reshape(1, -1)
         p_out = np.asarray(measured["p_out"], dtype=float).reshape(1, -1)
+        st = self.estimator.state  # (its last sample's time: the readings' step)
+        self._dt = time - st[0, EK.T_LAST] if st[0, EK.HAVE_T] > 0.0 else np.nan
         o = self.estimator.update([time], cmd, p_in, p_out)
         self._p_in, self._p_out = p_in[0], p_out[0]
         self._x = o["x"][0]
@@ -358,7 +359,6 @@ class PressureBased(_CutOff):
         began = stalled & np.isnan(self._stall_since)
         self._stall_x = np.where(began, self._x, self._stall_x)
         self._stall_since = np.where(stalled, np.where(began, time, self._stall_since), np.nan)
-        self._dt, self._t_last = time - self._t_last, time
         if self.learner is not None and self.learner.update([time], cmd, p_in, p_out, load=o["load"]):
             self.estimator.set_k(*self.learner.k())
 
@@ -413,14 +413,15 @@ class PressureBased(_CutOff):
         the model's speed at the pressures of the sample for the stop delay and the load's change
         of it (the flow of a pulse lasts at most its stop delay after the off). Only a move this
         short is run on as a pulse: a long one's start costs no run of the estimator."""
-        prm, ext = self.estimator.prm, self.direction >= 0
-        load = self.estimator.state[:, EK.LOAD]
-        col = lambda e, r: np.where(ext, prm[:, e], prm[:, r])  # noqa: E731
-        drive = (col(EK.AIN_E, EK.AIN_R) * self._p_in - col(EK.AOUT_E, EK.AOUT_R) * self._p_out
-                 - col(EK.F_E, EK.F_R) - np.where(ext, load, -load))
-        speed = col(EK.K_E, EK.K_R) * np.maximum(drive, 0.0) ** col(EK.N_E, EK.N_R) / col(EK.AIN_E, EK.AIN_R)
-        delay = col(EK.DELAY_OFF_E, EK.DELAY_OFF_R) + np.abs(col(EK.LOAD_OFF_E, EK.LOAD_OFF_R) * load)
-        return 2.0 * speed * delay
+        prm, load = self.estimator.prm, self.estimator.state[:, EK.LOAD]
+        reach = []
+        for direction, (a_in, a_out, k, force, n, off, per_load) in (
+                ("extend", (EK.AIN_E, EK.AOUT_E, EK.K_E, EK.F_E, EK.N_E, EK.DELAY_OFF_E, EK.LOAD_OFF_E)),
+                ("retract", (EK.AIN_R, EK.AOUT_R, EK.K_R, EK.F_R, EK.N_R, EK.DELAY_OFF_R, EK.LOAD_OFF_R))):
+            model = FlowModel("", direction, "", prm[:, a_in], prm[:, a_out], prm[:, k], prm[:, force], prm[:, n])
+            speed = np.abs(model.speed(self._p_in, self._p_out, load))  # (each cylinder's own model, as arrays)
+            reach.append(2.0 * speed * (prm[:, off] + np.abs(prm[:, per_load] * load)))
+        return np.where(self.direction >= 0, *reach)
 
 
 class SensorFeedback(_CutOff):

@@ -348,12 +348,12 @@ class StrokeEstimator:
         m = max(int(np.ceil(seconds / dt)), 1)
         t0 = self.state[sel[0], EK.T_LAST] if self.state[sel[0], EK.HAVE_T] > 0.0 else 0.0
         time = t0 + dt * np.arange(1, m + 1)
-        state = np.ascontiguousarray(self.state[sel])
+        state = self.state[sel]  # (a copy: the estimator's own is left as it is)
         shape = (len(sel), m)
         readings = [np.zeros(shape), np.repeat(np.asarray(p_in, dtype=float)[sel, None], m, axis=1),
                     np.repeat(np.asarray(p_out, dtype=float)[sel, None], m, axis=1)]
         rows = [np.empty(shape, dtype) for dtype in OUTPUTS.values()]
-        EK.run(time, *readings, np.ascontiguousarray(self.prm[sel]), state, *rows)
+        EK.run(time, *readings, self.prm[sel], state, *rows)
         out[sel] = state[:, EK.X]
         return out
 
